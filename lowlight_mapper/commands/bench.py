@@ -1,0 +1,38 @@
+"""``lowlight-mapper bench SUITE``: benchmark tables (markdown + JSON) with the peers side by side."""
+
+from __future__ import annotations
+
+SUITES = ["pipeline", "enhance", "track", "refine", "fuse", "synth", "ablation"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks: accuracy, speed and memory against peers")
+    p.add_argument("suite", choices=SUITES + ["all"], help="which suite (all = every suite)")
+    p.add_argument("--quick", action="store_true", help="fewer frames and seeds (minutes, not hours)")
+    p.add_argument("--out", default="bench_results", help="output folder for SUITE.md / SUITE.json")
+    p.add_argument("--data", default=None, help="shared data folder (default: ../shared/data or $LOWLIGHT_MAPPER_DATA)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds for random methods (default 5, quick 3)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import importlib
+    import logging
+
+    from ..bench.common import write_tables
+
+    log = logging.getLogger("lowlight_mapper.bench")
+    suites = SUITES if args.suite == "all" else [args.suite]
+    for s in suites:
+        try:
+            mod = importlib.import_module(f"..bench.{s}", __package__)
+        except ModuleNotFoundError as e:
+            if e.name and e.name.endswith(f"bench.{s}"):
+                log.warning("bench %s: suite not available in this build, skipped", s)
+                continue
+            raise
+        tables = mod.run(args)
+        md, js = write_tables(tables, args.out, s)
+        print(md.read_text())
+        print(f"written {md} and {js}")
+    return 0

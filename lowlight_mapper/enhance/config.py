@@ -1,0 +1,31 @@
+"""Config of the enhance stage (owned by the enhance package)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+
+@dataclass(frozen=True)
+class EnhanceConfig:
+    """Low-light enhancement of every frame before tracking and fusion."""
+
+    method: str = "uvle"  # uvle | uvle-fast | msrcr | lime | clahe | gamma | auto-gamma | none | zero-dce | zero-dce-pp
+    iterations: int = 5  # UVLE-Net: number n of reflectance maps applied (0..8)
+    downscale: int = 8  # uvle-fast: estimate the maps at 1/downscale and upsample them
+    weights: Optional[str] = None  # UVLE-Net weights file; null = the shipped weights
+    update: str = "bounded"  # Eq. 2 reading: bounded (I + R I (1 - I)) | log (log I - log L)
+    temporal_smoothing: float = 0.0  # 0..1 exponential smoothing of the maps over frames
+    gamma: float = 0.45  # gamma method: exponent
+    clahe_clip: float = 2.0  # CLAHE clip limit
+    clahe_tiles: int = 8  # CLAHE tiles per side
+    batch_size: int = 8  # frames per inference batch
+    device: str = "auto"  # auto | cpu | cuda
+
+    def validate(self) -> None:
+        if not 0 <= self.iterations <= 8:
+            raise ValueError(f"iterations must be in 0..8, got {self.iterations}")
+        if self.downscale < 1:
+            raise ValueError(f"downscale must be >= 1, got {self.downscale}")
+        if not 0.0 <= self.temporal_smoothing < 1.0:
+            raise ValueError(f"temporal_smoothing must be in [0, 1), got {self.temporal_smoothing}")

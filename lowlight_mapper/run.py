@@ -1,0 +1,222 @@
+"""Run directories: numbered stage folders, a manifest, computed cache keys, atomic outputs.
+
+Layout of a run directory ``RUN/``::
+
+    RUN/manifest.json          stage -> cache key, version, timing, status
+    RUN/recipe.yaml            the resolved recipe (yaml.safe_dump)
+    RUN/log.txt                the log of every invocation
+    RUN/10_enhance/ ...        one folder per stage, holding a .stage.json with its key
+
+A stage's cache key is the SHA-256 of its name, its code version, its resolved config and the
+digests of its inputs (the recording's digest, the keys of the stages it reads). Same key and the
+folder complete: the stage is skipped. A changed parameter changes that stage's key, and through
+the input digests the keys of every stage after it. Outputs are written into a temporary folder
+``RUN/.NAME.tmp-PID`` and renamed into place only when the stage function returned, so a killed
+run never leaves a half-written folder that looks complete. The input recording is only read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+log = logging.getLogger(__name__)
+
+STAGE_FILE = ".stage.json"
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+
+
+def digest_path(path: str | Path, chunk: int = 1 << 20) -> str:
+    """Content digest of a file or folder, cheap on large recordings.
+
+    Files up to 8 MiB are hashed whole; larger ones by size plus their first, middle and last MiB.
+    Folders hash the sorted relative names and sizes of every file plus the content of files up to
+    64 KiB (indexes, calibration, poses) — an edited calibration or a changed frame count changes
+    the digest, re-encoding every image to the same size does not.
+    """
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_file():
+        size = path.stat().st_size
+        h.update(f"file:{size}".encode())
+        with open(path, "rb") as f:
+            if size <= 8 * chunk:
+                h.update(f.read())
+            else:
+                for off in (0, size // 2, size - chunk):
+                    f.seek(off)
+                    h.update(f.read(chunk))
+        return h.hexdigest()
+    if path.is_dir():
+        for p in sorted(path.rglob("*")):
+            if not p.is_file():
+                continue
+            rel = p.relative_to(path).as_posix()
+            size = p.stat().st_size
+            h.update(f"{rel}:{size};".encode())
+            if size <= 65536:
+                h.update(p.read_bytes())
+        return h.hexdigest()
+    raise FileNotFoundError(path)
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def atomic_write_json(path: str | Path, obj: Any) -> Path:
+    return atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+@dataclass
+class StageResult:
+    name: str
+    path: Path
+    key: str
+    skipped: bool
+    seconds: float
+    outputs: dict
+
+
+class RunDir:
+    """A run directory with cached, atomically written stages."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.manifest_path = self.root / "manifest.json"
+        self._clean_stale_tmp()
+
+    # ---- manifest ----------------------------------------------------------------------------
+    def manifest(self) -> dict:
+        if self.manifest_path.is_file():
+            try:
+                return json.loads(self.manifest_path.read_text())
+            except json.JSONDecodeError:
+                log.warning("%s: unreadable manifest, starting a new one", self.manifest_path)
+        return {"stages": {}}
+
+    def _update_manifest(self, name: str, entry: dict) -> None:
+        m = self.manifest()
+        m.setdefault("stages", {})[name] = entry
+        atomic_write_json(self.manifest_path, m)
+
+    def set_meta(self, **kv: Any) -> None:
+        m = self.manifest()
+        m.setdefault("meta", {}).update(kv)
+        atomic_write_json(self.manifest_path, m)
+
+    def _clean_stale_tmp(self) -> None:
+        for p in self.root.glob(".*.tmp-*"):
+            try:
+                pid = int(p.name.rsplit("-", 1)[1])
+            except ValueError:
+                pid = -1
+            if pid > 0 and pid != os.getpid() and _pid_alive(pid):
+                continue
+            log.info("removing half-written %s from an interrupted run", p.name)
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+    # ---- stages ------------------------------------------------------------------------------
+    @staticmethod
+    def stage_key(name: str, version: int | str, config: Any, inputs: dict[str, str]) -> str:
+        payload = canonical_json({"stage": name, "version": str(version), "config": config, "inputs": inputs})
+        return hashlib.sha256(payload.encode()).hexdigest()[:20]
+
+    def stage_dir(self, name: str) -> Path:
+        return self.root / name
+
+    def completed_key(self, name: str) -> str | None:
+        f = self.stage_dir(name) / STAGE_FILE
+        if not f.is_file():
+            return None
+        try:
+            return json.loads(f.read_text()).get("key")
+        except json.JSONDecodeError:
+            return None
+
+    def run_stage(
+        self,
+        name: str,
+        version: int | str,
+        config: Any,
+        inputs: dict[str, str],
+        fn: Callable[[Path], dict | None],
+        force: bool = False,
+    ) -> StageResult:
+        """Run ``fn(tmp_dir) -> outputs`` unless a complete folder with the same key exists.
+
+        ``outputs`` (a JSON-able dict the function returns: numbers, file names) is stored in the
+        stage's ``.stage.json`` and returned again when the stage is skipped.
+        """
+        key = self.stage_key(name, version, config, inputs)
+        final = self.stage_dir(name)
+        if not force and self.completed_key(name) == key:
+            info = json.loads((final / STAGE_FILE).read_text())
+            log.info("stage %s: up to date (key %s), skipped", name, key)
+            return StageResult(name, final, key, True, 0.0, info.get("outputs", {}))
+        tmp = self.root / f".{name}.tmp-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        log.info("stage %s: running (key %s)", name, key)
+        t0 = time.perf_counter()
+        started = time.strftime("%Y-%m-%dT%H:%M:%S")
+        self._update_manifest(name, {"key": key, "version": str(version), "status": "running", "started": started})
+        try:
+            outputs = fn(tmp) or {}
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            self._update_manifest(name, {"key": key, "version": str(version), "status": "failed", "started": started})
+            raise
+        seconds = time.perf_counter() - t0
+        info = {"stage": name, "key": key, "version": str(version), "inputs": inputs, "config": config,
+                "seconds": round(seconds, 3), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "outputs": outputs}
+        (tmp / STAGE_FILE).write_text(json.dumps(info, indent=2, default=_json_default))
+        # swap into place: old folder aside, new folder in, old folder removed
+        trash = None
+        if final.exists():
+            trash = self.root / f".{name}.old-{os.getpid()}"
+            if trash.exists():
+                shutil.rmtree(trash)
+            os.replace(final, trash)
+        os.replace(tmp, final)
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
+        self._update_manifest(name, {"key": key, "version": str(version), "status": "done", "started": started,
+                                     "seconds": round(seconds, 3)})
+        log.info("stage %s: done in %.1f s", name, seconds)
+        return StageResult(name, final, key, False, seconds, outputs)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
