@@ -17,6 +17,7 @@ run never leaves a half-written folder that looks complete. The input recording 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -25,7 +26,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -129,16 +130,54 @@ class RunDir:
         m.setdefault("meta", {}).update(kv)
         atomic_write_json(self.manifest_path, m)
 
-    def _clean_stale_tmp(self) -> None:
-        for p in self.root.glob(".*.tmp-*"):
+    def mark_stage(self, name: str, status: str, **kv: Any) -> None:
+        """Record a stage that was not run (e.g. ``not applicable: no ground truth``) in the manifest."""
+        self._update_manifest(name, {"status": status, **kv})
+
+    def _clean_stale_tmp(self, locked: bool = False) -> None:
+        """Remove temporary folders of interrupted runs (of dead processes; every one when ``locked``)."""
+        stale = sorted(self.root.glob(".*.tmp-*")) + sorted(self.root.glob(".*.old-*"))
+        for p in stale:
             try:
                 pid = int(p.name.rsplit("-", 1)[1])
             except ValueError:
                 pid = -1
-            if pid > 0 and pid != os.getpid() and _pid_alive(pid):
+            if not locked and pid > 0 and pid != os.getpid() and _pid_alive(pid):
                 continue
+            if ".old-" in p.name:
+                # killed between moving the old folder aside and moving the new one in
+                final = self.root / p.name[1:].rsplit(".old-", 1)[0]
+                if not final.exists() and (p / STAGE_FILE).is_file():
+                    log.info("restoring %s from an interrupted swap", final.name)
+                    os.replace(p, final)
+                    continue
             log.info("removing half-written %s from an interrupted run", p.name)
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+    # ---- exclusive use ------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self) -> Iterator["RunDir"]:
+        """Hold ``RUN/.lock`` (``flock``) so two runs never write one run directory at once.
+
+        Raises :class:`~lowlight_mapper.errors.StageError` when another live process holds it.
+        The lock goes with the process, so a killed run leaves nothing to clean up.
+        """
+        import fcntl
+
+        from .errors import StageError
+
+        fh = open(self.root / ".lock", "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.close()
+            raise StageError(f"{self.root}: another run is using this run directory") from None
+        try:
+            self._clean_stale_tmp(locked=True)
+            yield self
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            fh.close()
 
     # ---- stages ------------------------------------------------------------------------------
     @staticmethod
@@ -188,9 +227,10 @@ class RunDir:
         self._update_manifest(name, {"key": key, "version": str(version), "status": "running", "started": started})
         try:
             outputs = fn(tmp) or {}
-        except BaseException:
+        except BaseException as e:
             shutil.rmtree(tmp, ignore_errors=True)
-            self._update_manifest(name, {"key": key, "version": str(version), "status": "failed", "started": started})
+            self._update_manifest(name, {"key": key, "version": str(version), "status": "failed", "started": started,
+                                         "error": f"{type(e).__name__}: {e}"[:500]})
             raise
         seconds = time.perf_counter() - t0
         info = {"stage": name, "key": key, "version": str(version), "inputs": inputs, "config": config,

@@ -14,3 +14,5 @@ class EvaluateConfig:
     rpe_delta: int = 1  # RPE frame offset
     fscore_threshold: float = 0.02  # mesh F-score threshold, m
     mesh_samples: int = 200000  # points sampled per mesh
+    mesh_crop: str = "observed"  # none | bbox | observed (GT surface some ground-truth camera saw)
+    mesh_icp: bool = False  # ICP-align the mesh to GT after the trajectory alignment

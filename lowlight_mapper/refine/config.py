@@ -4,20 +4,58 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+_LOSSES = ("trivial", "soft_l1", "cauchy", "huber")
+
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """pycolmap refinement."""
+    """pycolmap refinement: triangulation, bundle adjustment, loop closure, segment merging."""
 
-    enabled: bool = True
+    enabled: bool = True  # false: pass the VO trajectory through unchanged (still writes the model)
     min_track_length: int = 2  # keyframe observations needed to triangulate a track
-    min_tri_angle_deg: float = 1.5
-    max_reproj_error_px: float = 4.0
+    min_tri_angle_deg: float = 1.5  # monocular / no-depth tracks: smallest triangulation angle kept
+    max_reproj_error_px: float = 4.0  # observations further than this from their point are dropped
+    depth_min_m: float = 0.1  # RGB-D: depths outside [min, max] are not used to initialise points
+    depth_max_m: float = 8.0
     loss: str = "cauchy"  # robust loss of bundle adjustment: trivial | soft_l1 | cauchy | huber
-    loss_scale_px: float = 1.0
-    prior_position_sigma_m: float = 0.02  # RGB-D: VO position prior std (keeps metric scale)
-    loop_closure: bool = True
+    loss_scale_px: float = 1.0  # where the robust loss starts to bend, pixels
+    rgbd_scale: str = "depth"  # RGB-D metric scale from: depth (virtual stereo residuals) | priors (VO positions) | both
+    depth_sigma_rel: float = 0.01  # RGB-D: relative depth noise; weighs depth against reprojection (depth mode)
+    prior_position_sigma_m: float = 0.05  # RGB-D: VO position prior std (priors mode; keeps metric scale)
+    refine_intrinsics: bool = False  # also refine fx, fy (never the principal point)
+    max_iterations: int = 100  # Ceres iterations per bundle adjustment
+    ba_rounds: int = 2  # BA, drop outlier observations, BA again
+    threads: int = -1  # Ceres threads (-1: all)
+    # ---- loop closure ------------------------------------------------------------------------
+    loop_closure: bool = True  # needs the enhanced frames (FrameStore)
     loop_min_gap_keyframes: int = 15  # candidates at least this many keyframes apart
-    loop_min_inliers: int = 40
+    loop_min_inliers: int = 40  # geometrically verified matches needed to accept a loop
+    loop_candidates: int = 3  # best appearance candidates verified per keyframe
+    loop_features: int = 1000  # ORB features per keyframe
+    loop_max_per_keyframe: int = 2  # loops accepted per query keyframe
+    loop_pnp_threshold_px: float = 3.0  # RANSAC threshold of the PnP / essential check
+    # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
-    max_iterations: int = 100
+    incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written
+
+    def validate(self) -> None:
+        if self.loss not in _LOSSES:
+            raise ValueError(f"loss must be one of {list(_LOSSES)}, got {self.loss!r}")
+        if self.incremental not in ("auto", "always", "never"):
+            raise ValueError(f"incremental must be auto | always | never, got {self.incremental!r}")
+        if self.rgbd_scale not in ("depth", "priors", "both"):
+            raise ValueError(f"rgbd_scale must be depth | priors | both, got {self.rgbd_scale!r}")
+        if not self.depth_sigma_rel > 0:
+            raise ValueError(f"depth_sigma_rel must be > 0, got {self.depth_sigma_rel}")
+        if self.min_track_length < 2:
+            raise ValueError(f"min_track_length must be >= 2, got {self.min_track_length}")
+        for name in ("min_tri_angle_deg", "max_reproj_error_px", "loss_scale_px", "prior_position_sigma_m",
+                     "loop_pnp_threshold_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.depth_min_m < self.depth_max_m:
+            raise ValueError(f"need 0 <= depth_min_m < depth_max_m, got {self.depth_min_m}, {self.depth_max_m}")
+        if self.max_iterations < 1 or self.ba_rounds < 1:
+            raise ValueError("max_iterations and ba_rounds must be >= 1")
+        if self.loop_min_gap_keyframes < 2 or self.loop_min_inliers < 8 or self.loop_candidates < 1:
+            raise ValueError("loop_min_gap_keyframes >= 2, loop_min_inliers >= 8, loop_candidates >= 1 needed")

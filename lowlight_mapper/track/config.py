@@ -4,26 +4,77 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+FRONTENDS = ("klt", "klt-lowq", "orb")
+MODES = ("auto", "rgbd", "mono")
+
 
 @dataclass(frozen=True)
 class TrackConfig:
     """KLT visual odometry."""
 
     mode: str = "auto"  # auto (rgbd when depth exists) | rgbd | mono
-    frontend: str = "klt"  # klt | klt-lowq | orb (peers)
+    frontend: str = "klt"  # klt | klt-lowq (quality_level / 10) | orb (peers)
     max_corners: int = 200  # replenish live tracks to this count
     quality_level: float = 0.01  # Shi-Tomasi relative quality
+    lowq_factor: float = 0.1  # klt-lowq: quality_level is multiplied by this
     min_distance: int = 12  # pixels between corners
     grid_cols: int = 8  # uniform spread: buckets across
     grid_rows: int = 6  # uniform spread: buckets down
     lk_window: int = 21  # Lucas-Kanade window, pixels
     lk_levels: int = 3  # pyramid levels
+    lk_iterations: int = 20  # Lucas-Kanade iterations per level
     fb_threshold_px: float = 1.0  # forward-backward check
+    border_px: int = 8  # tracks closer than this to the border are dropped
     ransac_threshold_px: float = 2.0  # PnP / essential RANSAC inlier threshold
+    ransac_iterations: int = 100  # PnP RANSAC iterations
     keyframe_parallax_px: float = 20.0  # new keyframe when median parallax since last exceeds it
     keyframe_min_tracked: float = 0.6  # ... or the share of keyframe tracks still alive drops below it
+    keyframe_min_map_points: int = 60  # RGB-D: ... or fewer live tracks than this carry a 3-D point
+    local_map_keyframes: int = 5  # map points of this many recent keyframes are kept for tracking
     min_inliers: int = 15  # below: weak tracking (depth ICP carries the pose in RGB-D)
+    min_inlier_ratio: float = 0.3  # below this share of PnP inliers tracking counts as weak
     icp_fallback: bool = True  # RGB-D: point-to-plane ICP against the keyframe when colour is weak
+    icp_voxel_m: float = 0.04  # ICP point clouds are voxel-downsampled to this size
+    icp_max_dist_m: float = 0.08  # ICP correspondence distance
+    icp_iterations: int = 15
+    icp_min_fitness: float = 0.3  # ICP results with fewer matched points than this share are rejected
+    max_motion_m: float = 0.3  # a frame-to-frame jump larger than this is rejected as a failure
     depth_min_m: float = 0.1
     depth_max_m: float = 6.0
+    reloc_keyframes: int = 5  # relocalise against this many recent keyframes
+    lost_frames_new_segment: int = 10  # lost longer than this: start a new segment
+    mono_init_parallax_px: float = 25.0  # monocular: median parallax needed for the two-view start
+    mono_min_init_points: int = 60  # monocular: triangulated points needed to accept the start
+    mono_min_angle_deg: float = 1.0  # monocular: minimum triangulation angle of a new point
+    stats_plot: bool = True  # write stats.png
     seed: int = 0  # RANSAC seed
+
+    @property
+    def effective_quality(self) -> float:
+        return self.quality_level * (self.lowq_factor if self.frontend == "klt-lowq" else 1.0)
+
+    def validate(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {list(MODES)}, got {self.mode!r}")
+        if self.frontend not in FRONTENDS:
+            raise ValueError(f"frontend must be one of {list(FRONTENDS)}, got {self.frontend!r}")
+        if self.max_corners < 8:
+            raise ValueError(f"max_corners must be >= 8, got {self.max_corners}")
+        if not 0.0 < self.quality_level < 1.0:
+            raise ValueError(f"quality_level must be in (0, 1), got {self.quality_level}")
+        if self.grid_cols < 1 or self.grid_rows < 1:
+            raise ValueError("grid_cols and grid_rows must be >= 1")
+        if self.lk_window < 3 or self.lk_window % 2 == 0:
+            raise ValueError(f"lk_window must be odd and >= 3, got {self.lk_window}")
+        if not 0 <= self.lk_levels <= 8:
+            raise ValueError(f"lk_levels must be in 0..8, got {self.lk_levels}")
+        if self.fb_threshold_px <= 0 or self.ransac_threshold_px <= 0:
+            raise ValueError("fb_threshold_px and ransac_threshold_px must be > 0")
+        if not 0.0 <= self.keyframe_min_tracked <= 1.0:
+            raise ValueError(f"keyframe_min_tracked must be in [0, 1], got {self.keyframe_min_tracked}")
+        if self.min_inliers < 4:
+            raise ValueError(f"min_inliers must be >= 4 (PnP), got {self.min_inliers}")
+        if not 0 < self.depth_min_m < self.depth_max_m:
+            raise ValueError("need 0 < depth_min_m < depth_max_m")
+        if self.local_map_keyframes < 1 or self.reloc_keyframes < 1:
+            raise ValueError("local_map_keyframes and reloc_keyframes must be >= 1")

@@ -1,0 +1,361 @@
+"""``lowlight-mapper bench track``: the KLT VO against its peers, under every enhancer.
+
+Sequences:
+* ``redkitchen-dark``: the 500 redkitchen frames of the shared data darkened with the project's
+  low-light camera model (``synth.darken``, schedule ``dim-to-dark``: dim for the first 20 %, a
+  log ramp to very dark until 60 %, very dark after), colour camera fx = 525 with depth
+  registered into it (the reader's registration, ``camera.depth_fx = 585``, 2.5 cm baseline);
+* ``redkitchen-lit``: the same frames as recorded;
+* the synthetic dark site, when ``synth`` provides one (a line says when it is skipped);
+* the EuRoC excerpt (monocular), for speed only (the drone stands still there).
+
+Methods: ours (KLT + keyframe local map + PnP + ICP fallback) under every enhancer; the ORB front
+end (ORB-SLAM2-like descriptor matching) and KLT with a lowered Shi-Tomasi quality (``klt-lowq``)
+in the same code path; Open3D's RGB-D odometry (``compute_rgbd_odometry``, hybrid term, chained
+frame to frame); a simple frame-to-frame KLT + PnP tracker. RANSAC makes runs random: each
+seeded method runs ``--seeds`` times and the table gives the median ATE and its spread (min-max).
+ATE is the RMSE after Sim(3) alignment (KinectFusion ground truth; trackers show scale ~1.1
+against it) with SE(3) beside it; RPE is the RMSE of the translation error over 1 s (30 frames).
+ms/frame is the tracker's own time (enhancement excluded), measured on a loaded shared machine.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import Intrinsics, Trajectory, invert_pose, umeyama
+from .common import Table
+
+log = logging.getLogger(__name__)
+
+KITCHEN = "redkitchen_0000_0499"
+ENHANCERS = ("none", "gamma", "auto-gamma", "clahe", "msrcr", "lime", "zero-dce", "zero-dce-pp", "uvle")
+KITCHEN_CAMERA = ["camera.fx=525", "camera.fy=525", "camera.cx=320", "camera.cy=240", "camera.depth_fx=585",
+                  "camera.depth_fy=585", "camera.depth_cx=320", "camera.depth_cy=240", "camera.depth_to_color_x_m=0.025"]
+
+
+# --------------------------------------------------------------------------------------------
+# data
+# --------------------------------------------------------------------------------------------
+
+
+def kitchen_sequence(data_dir: Path, n: int | None = None, registered: bool = True):
+    """The redkitchen frames as a Sequence (colour fx=525 with registered depth, or the file's K=585)."""
+    from ..config import load_recipe
+
+    over = list(KITCHEN_CAMERA) if registered else []
+    if n is not None:
+        over.append(f"reader.stop={n}")
+    rec = load_recipe(None, over)
+    try:
+        from ..io.open import open_sequence
+
+        return open_sequence(data_dir / KITCHEN, rec)
+    except Exception:  # readers still landing: the 7-Scenes reader directly
+        from ..io.sevenscenes import SevenScenesSequence
+
+        return SevenScenesSequence(data_dir / KITCHEN, rec)
+
+
+def load_frames(seq, darken=None) -> list[dict]:
+    """Frames as dicts (index, timestamp, grey, depth, gt) with grey darkened by ``darken`` (DarkenParams)."""
+    from ..io.base import rgb_to_grey
+
+    frames = []
+    it = iter(seq)
+    if darken is not None:
+        from ..synth.darken import darken_frames, exposure_schedule
+
+        exp = exposure_schedule(len(seq), darken, seq.timestamps)
+        it = darken_frames(it, exp, darken)
+    for fr in it:
+        grey = fr.grey_u8 if fr.color_u8 is None else rgb_to_grey(fr.color_u8)
+        frames.append({"index": fr.index, "timestamp": fr.timestamp, "grey": grey, "depth": fr.depth_m,
+                       "gt": fr.world_from_cam_gt})
+    return frames
+
+
+def enhance_frames(frames: list[dict], method: str) -> tuple[list[np.ndarray], float]:
+    """Grey images enhanced by ``method`` and the enhancer's mean ms per frame."""
+    if method == "none":
+        return [f["grey"] for f in frames], 0.0
+    from ..enhance.api import get_enhancer
+    from ..enhance.config import EnhanceConfig
+
+    enh = get_enhancer(EnhanceConfig(method=method))
+    enh.reset()
+    out, t0 = [], time.perf_counter()
+    for f in frames:
+        out.append(enh.enhance(f["grey"])[0])
+    return out, (time.perf_counter() - t0) * 1000.0 / max(1, len(frames))
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+
+
+def ate_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray, with_scale: bool) -> tuple[float, float]:
+    """(ATE RMSE m, scale) after Umeyama alignment (Sim(3) or SE(3))."""
+    if len(est_xyz) < 3:
+        return float("nan"), float("nan")
+    try:
+        from ..evaluate.ate import ate as _ate  # the evaluate package's implementation when present
+
+        est = Trajectory(np.arange(len(est_xyz), dtype=float), _poses(est_xyz))
+        gt = Trajectory(np.arange(len(gt_xyz), dtype=float), _poses(gt_xyz))
+        r = _ate(est, gt, align="sim3" if with_scale else "se3")
+        rm = getattr(r, "rmse", None)
+        if rm is None and isinstance(r, dict):
+            rm = r.get("rmse")
+        sc = getattr(r, "scale", None) if not isinstance(r, dict) else r.get("scale")
+        if rm is not None:
+            return float(rm), float(sc if sc is not None else 1.0)
+    except Exception:  # not there yet, or a different result type: Umeyama here
+        pass
+    S = umeyama(est_xyz, gt_xyz, with_scale=with_scale)
+    e = np.linalg.norm(S.apply_points(est_xyz) - gt_xyz, axis=1)
+    return float(np.sqrt(np.mean(e ** 2))), float(S.s)
+
+
+def _poses(xyz: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(xyz), 1, 1))
+    T[:, :3, 3] = xyz
+    return T
+
+
+def rpe_rmse(est: dict[int, np.ndarray], gt: dict[int, np.ndarray], delta: int = 30) -> float:
+    """RMSE of the relative translation error over ``delta`` frames (frames with both poses)."""
+    errs = []
+    for i in est:
+        j = i + delta
+        if j in est and i in gt and j in gt:
+            de = invert_pose(est[i]) @ est[j]
+            dg = invert_pose(gt[i]) @ gt[j]
+            errs.append(np.linalg.norm((invert_pose(dg) @ de)[:3, 3]))
+    return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
+
+
+def evaluate(poses: dict[int, np.ndarray], frames: list[dict]) -> dict:
+    gt = {f["index"]: f["gt"] for f in frames if f["gt"] is not None}
+    idx = [i for i in sorted(poses) if i in gt]
+    if len(idx) < 3:
+        return {"ate_sim3": float("nan"), "ate_se3": float("nan"), "scale": float("nan"), "rpe": float("nan")}
+    E = np.stack([poses[i][:3, 3] for i in idx])
+    G = np.stack([gt[i][:3, 3] for i in idx])
+    a3, s = ate_rmse(E, G, True)
+    a6, _ = ate_rmse(E, G, False)
+    return {"ate_sim3": a3, "ate_se3": a6, "scale": s, "rpe": rpe_rmse(poses, gt)}
+
+
+# --------------------------------------------------------------------------------------------
+# methods
+# --------------------------------------------------------------------------------------------
+
+
+def run_ours(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, cfg, mode: str = "rgbd") -> dict:
+    from ..track.stage import make_tracker, run_tracker
+
+    tr = make_tracker(cfg, intr, mode)
+    res = run_tracker(tr, ((f["index"], f["timestamp"], g, f["depth"] if mode == "rgbd" else None)
+                           for f, g in zip(frames, greys)))
+    poses = {r.index: r.world_from_cam for r in res if r.world_from_cam is not None}
+    st = [r.status for r in res]
+    return {"poses": poses, "ms": float(np.mean([r.ms for r in res])), "share": len(poses) / max(1, len(res)),
+            "segments": len({r.segment for r in res if r.segment >= 0}), "lost": st.count("lost"),
+            "relocalised": st.count("relocalised"), "depth_carried": sum(r.source in ("icp", "reloc-icp") for r in res)}
+
+
+def run_frame_to_frame(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, cfg) -> dict:
+    """The simple baseline: KLT tracks, 3-D points from the previous frame's depth, PnP, chained."""
+    from ..track.klt import KLTFrontEnd
+    from ..track.rgbd import sample_depth
+    from ..track.vo import seed_rng, solve_pnp
+
+    fe = KLTFrontEnd(cfg)
+    poses, pose = {}, np.eye(4)
+    prev = None
+    ms, fails = [], 0
+    for f, g in zip(frames, greys):
+        t0 = time.perf_counter()
+        seed_rng(cfg.seed * 1000003 + f["index"])
+        tr = fe.track(g)
+        if prev is not None:
+            pid, puv, pdepth = prev
+            common, ia, ib = np.intersect1d(tr.ids, pid, return_indices=True)
+            d = sample_depth(pdepth, puv[ib], cfg.depth_min_m, cfg.depth_max_m)
+            ok = d > 0
+            obj = intr.backproject(puv[ib][ok], d[ok])  # in the previous camera
+            rel, inl = solve_pnp(intr.K, obj, tr.uv[ia][ok].astype(np.float64), cfg, None) if ok.sum() >= 6 else (None, None)
+            if rel is not None:
+                pose = pose @ rel  # prev_from_cur chained
+            else:
+                fails += 1
+        poses[f["index"]] = pose.copy()
+        prev = (tr.ids, tr.uv.astype(np.float64), f["depth"])
+        ms.append((time.perf_counter() - t0) * 1000.0)
+    return {"poses": poses, "ms": float(np.mean(ms)), "share": 1.0 - fails / max(1, len(frames)), "segments": 1,
+            "lost": fails, "relocalised": 0, "depth_carried": 0}
+
+
+def run_open3d_odometry(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, stride: int = 1) -> dict:
+    """Open3D's RGB-D odometry (hybrid photometric + depth term), chained frame to frame."""
+    import open3d as o3d
+
+    pin = o3d.camera.PinholeCameraIntrinsic(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+    opt = o3d.pipelines.odometry.OdometryOption()
+    jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
+
+    def rgbd(g, d):
+        c = o3d.geometry.Image(np.ascontiguousarray(np.repeat(g[..., None], 3, axis=2)))
+        dd = o3d.geometry.Image(np.ascontiguousarray(d.astype(np.float32)))
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(c, dd, depth_scale=1.0, depth_trunc=4.0,
+                                                                   convert_rgb_to_intensity=True)
+
+    poses, pose, prev, vel = {}, np.eye(4), None, np.eye(4)
+    ms, fails = [], 0
+    for f, g in list(zip(frames, greys))[::stride]:
+        t0 = time.perf_counter()
+        cur = rgbd(g, f["depth"])
+        if prev is not None:
+            ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(cur, prev, pin, vel, jac, opt)
+            if ok:
+                vel = np.asarray(T)
+            else:
+                fails += 1
+            pose = pose @ vel  # prev_from_cur
+        poses[f["index"]] = pose.copy()
+        prev = cur
+        ms.append((time.perf_counter() - t0) * 1000.0)
+    return {"poses": poses, "ms": float(np.mean(ms)), "share": 1.0 - fails / max(1, len(poses)), "segments": 1,
+            "lost": fails, "relocalised": 0, "depth_carried": 0}
+
+
+# --------------------------------------------------------------------------------------------
+# the suite
+# --------------------------------------------------------------------------------------------
+
+COLUMNS = ["sequence", "method", "enhancer", "runs", "ATE Sim3 median (m)", "ATE Sim3 min-max (m)", "ATE SE3 (m)",
+           "scale", "RPE 1 s (m)", "with pose", "segments", "lost", "depth-carried", "ms/frame"]
+
+
+def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], frames: list[dict]) -> dict:
+    ev = [evaluate(r["poses"], frames) for r in runs]
+    a3 = np.array([e["ate_sim3"] for e in ev])
+    med = lambda k: float(np.median([e[k] for e in ev]))  # noqa: E731
+    mm = lambda k: float(np.median([r[k] for r in runs]))  # noqa: E731
+    spread = f"{np.nanmin(a3):.4f}-{np.nanmax(a3):.4f}" if len(a3) > 1 else "–"
+    table.add(seq_name, method, enh, len(runs), float(np.median(a3)), spread, med("ate_se3"), med("scale"), med("rpe"),
+              f"{100 * mm('share'):.1f} %", int(mm("segments")), int(mm("lost")), int(mm("depth_carried")), mm("ms"))
+    return {"ate_sim3": float(np.median(a3)), "spread": spread}
+
+
+def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhancers=ENHANCERS,
+              peers=("klt-lowq", "orb", "frame-to-frame", "open3d"), peer_enhancers=None,
+              sequences=("redkitchen-dark", "redkitchen-lit"), o3d_stride: int = 1) -> list[Table]:
+    from ..synth.darken import DarkenParams
+    from ..track.config import TrackConfig
+
+    tables = []
+    acc = Table("Tracking accuracy (redkitchen; ATE after Sim(3) alignment, SE(3) beside it)", COLUMNS)
+    acc.notes.append(f"Seeded methods: median over {seeds} seeds, spread min-max. Open3D odometry is deterministic "
+                     "(one run). ms/frame: tracker only, enhancement excluded; the 2-core machine was shared with other "
+                     "jobs (load 2-6) while this ran, so speeds are pessimistic.")
+    speed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
+    peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
+    seq = kitchen_sequence(data_dir, n_frames, registered=True)
+    intr = seq.intrinsics
+    base = TrackConfig()
+    for seq_name in sequences:
+        dark = seq_name.endswith("dark")
+        params = DarkenParams(schedule="dim-to-dark", seed=0) if dark else None
+        t0 = time.perf_counter()
+        frames = load_frames(seq, params)
+        log.info("%s: %d frames loaded in %.1f s", seq_name, len(frames), time.perf_counter() - t0)
+        mean = float(np.mean([f["grey"].mean() for f in frames[-len(frames) // 3:]]))
+        acc.notes.append(f"{seq_name}: {len(frames)} frames, mean grey of the last third {mean:.1f}/255.")
+        for enh in (enhancers if dark else ("none",)):
+            greys, ems = enhance_frames(frames, enh)
+            if dark:
+                speed.add(enh, ems)
+            runs = [run_ours(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
+            _row(acc, seq_name, "ours (klt)", enh, runs, frames)
+            if enh not in peer_enhancers and dark:
+                continue
+            for p in peers:
+                if p in ("klt-lowq", "orb"):
+                    runs = [run_ours(frames, greys, intr, replace(base, frontend=p, seed=s)) for s in range(seeds)]
+                    _row(acc, seq_name, f"ours ({p} front end)", enh, runs, frames)
+                elif p == "frame-to-frame":
+                    runs = [run_frame_to_frame(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
+                    _row(acc, seq_name, "frame-to-frame KLT+PnP", enh, runs, frames)
+                elif p == "open3d":
+                    sub = frames[::o3d_stride]
+                    runs = [run_open3d_odometry(sub, greys[::o3d_stride], intr)]
+                    _row(acc, seq_name, "Open3D RGB-D odometry" + (f" (every {o3d_stride}th)" if o3d_stride > 1 else ""),
+                         enh, runs, sub)
+            log.info("%s / %s done", seq_name, enh)
+    tables.append(acc)
+    if speed.rows:
+        tables.append(speed)
+    tables.append(speed_table(seq, intr))
+    try:
+        from ..synth import site  # noqa: F401  (the synthetic dark site, once the synth package has it)
+    except ImportError:
+        acc.notes.append("synthetic dark site: skipped (lowlight_mapper.synth has no site generator in this build).")
+    return tables
+
+
+def speed_table(seq, intr: Intrinsics, n: int = 150) -> Table:
+    """Front end alone and the whole RGB-D VO on lit 640x480 frames (200 corners)."""
+    from ..track.config import TrackConfig
+    from ..track.klt import make_frontend
+
+    frames = load_frames(_Head(seq, n))
+    t = Table("Speed (640x480, 200 corners; the shared 2-core machine was loaded)", ["part", "ms/frame", "frames/s"])
+    for fe_name in ("klt", "klt-lowq", "orb"):
+        fe = make_frontend(TrackConfig(frontend=fe_name))
+        t0 = time.perf_counter()
+        for f in frames:
+            fe.track(f["grey"])
+        ms = (time.perf_counter() - t0) * 1000.0 / len(frames)
+        t.add(f"front end {fe_name}", ms, 1000.0 / ms)
+    r = run_ours(frames, [f["grey"] for f in frames], intr, TrackConfig())
+    t.add("RGB-D VO (klt, whole)", r["ms"], 1000.0 / r["ms"])
+    return t
+
+
+class _Head:
+    """The first ``n`` frames of a sequence (iteration only)."""
+
+    def __init__(self, seq, n):
+        self.seq, self.n = seq, min(n, len(seq))
+        self.timestamps = seq.timestamps[: self.n]
+
+    def __len__(self):
+        return self.n
+
+    def __iter__(self):
+        for i in range(self.n):
+            yield self.seq[i]
+
+
+def run(args) -> list[Table]:
+    from ..data import shared_data_dir
+
+    data = shared_data_dir(getattr(args, "data", None))
+    if data is None or not (data / KITCHEN).is_dir():
+        t = Table("bench track", ["note"])
+        t.add(f"shared data with {KITCHEN} not found (--data or $LOWLIGHT_MAPPER_DATA): nothing measured")
+        return [t]
+    quick = bool(getattr(args, "quick", False))
+    seeds = args.seeds if getattr(args, "seeds", None) else (3 if quick else 5)
+    if quick:
+        return run_suite(data, n_frames=200, seeds=seeds, enhancers=("none", "clahe", "uvle"),
+                         peers=("klt-lowq", "orb", "frame-to-frame", "open3d"), o3d_stride=1)
+    return run_suite(data, n_frames=None, seeds=seeds)

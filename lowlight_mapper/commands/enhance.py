@@ -1,0 +1,59 @@
+"""``lowlight-mapper enhance IN OUT``: enhance a photo, a folder of photos or a whole recording."""
+
+from __future__ import annotations
+
+from .common import add_recipe_args
+
+METHODS = ["uvle", "uvle-fast", "uvle-full", "msrcr", "lime", "clahe", "gamma", "auto-gamma", "none",
+           "zero-dce", "zero-dce-pp"]
+PHOTO_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("enhance", help="enhance dark frames: a photo, a folder of photos or a recording",
+                       description="Enhance IN into OUT. A photo gives a photo; a folder of photos a folder "
+                                   "with the same names; a recording (EuRoC, TUM, 7-Scenes, bag) a recording of "
+                                   "the same kind with enhanced images (depth, poses, calibration unchanged).")
+    p.add_argument("input", help="photo, folder of photos, or recording")
+    p.add_argument("output", help="output photo / folder / recording (must not exist inside the input)")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="enhancer (default: the recipe's enhance.method, uvle = UVLE-Net fast path)")
+    p.add_argument("--iterations", type=int, default=None, help="UVLE-Net iterations n (0..8, default 5)")
+    p.add_argument("--downscale", type=int, default=None, help="UVLE-Net map resolution 1/N (default 8; 1 = full)")
+    p.add_argument("--weights", default=None, help="UVLE-Net (or Zero-DCE) weights file; default: shipped weights")
+    p.add_argument("--temporal-smoothing", type=float, default=None, help="0..1 smoothing of the maps over frames")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
+    p.add_argument("--format", dest="fmt", default=None, help="output format of a recording (default: the input's)")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    add_recipe_args(p)
+    p.set_defaults(func=run)
+
+
+def _cfg(args):
+    import dataclasses
+
+    from ..config import load_recipe
+
+    recipe = load_recipe(args.recipe, args.overrides)
+    changes = {k: v for k, v in {"method": args.method, "iterations": args.iterations, "downscale": args.downscale,
+                                 "weights": args.weights, "temporal_smoothing": args.temporal_smoothing,
+                                 "device": args.device}.items() if v is not None}
+    cfg = dataclasses.replace(recipe.enhance, **changes)
+    return recipe, cfg
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..enhance.files import enhance_path
+    from ..errors import InputError
+
+    recipe, cfg = _cfg(args)
+    src, dst = Path(args.input), Path(args.output)
+    if not src.exists():
+        raise InputError(src, "no such file or folder")
+    summary = enhance_path(cfg, src, dst, recipe=recipe, fmt=args.fmt, force=args.force)
+    print(f"{summary['kind']}: {summary['frames']} frame(s) enhanced with {cfg.method} -> {summary['output']} "
+          f"(mean grey {summary['raw_mean']:.1f} -> {summary['enhanced_mean']:.1f}, "
+          f"{summary['ms_per_frame']:.1f} ms/frame)")
+    return 0

@@ -1,0 +1,103 @@
+"""``lowlight-mapper run RECORDING --recipe R --out RUN``: the whole pipeline, resumable."""
+
+from __future__ import annotations
+
+from .common import add_recipe_args
+
+STAGE_HELP = "read, enhance, track, refine, fuse, export, evaluate (or 00_read, 10_enhance, ...)"
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "run", help="the whole pipeline on one recording (resumable; unchanged stages are skipped)",
+        description="Read, enhance, track, refine, fuse, export and (with ground truth) evaluate one recording "
+        "into a run directory. Rerunning resumes: stages whose recipe section and inputs are unchanged are "
+        "skipped; a changed parameter reruns that stage and those after it.")
+    p.add_argument("recording", help="recording: RealSense .bag, TUM RGB-D / 7-Scenes / EuRoC folder, images, video")
+    add_recipe_args(p, default="auto")
+    p.add_argument("--out", default=None, help="run directory (default runs/<recording name>)")
+    p.add_argument("--from", dest="from_stage", default=None, metavar="STAGE",
+                   help=f"rerun this stage and every one after it ({STAGE_HELP})")
+    p.add_argument("--only", default=None, metavar="STAGE", help="run only this stage (earlier ones must have run)")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE",
+                   help="rerun this stage even when up to date (repeatable)")
+    p.add_argument("--no-report", action="store_true", help="do not write report.html / report.json")
+    p.set_defaults(func=run)
+
+
+def add_log_file(path):
+    """Append the library's log to ``path`` (the run's ``log.txt``); returns the handler to remove."""
+    import logging
+    from pathlib import Path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    h = logging.FileHandler(path, encoding="utf-8")
+    h.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(name)s: %(message)s"))
+    root = logging.getLogger("lowlight_mapper")
+    prev = root.level or logging.WARNING
+    for other in root.handlers:  # the console keeps its level (-q: warnings only) ...
+        if other.level == logging.NOTSET:
+            other.setLevel(prev)
+    root.setLevel(min(prev, logging.INFO))  # ... while the file always gets INFO (DEBUG under -vv)
+    h.setLevel(min(prev, logging.INFO))
+    root.addHandler(h)
+    return h
+
+
+def print_summary(summary: dict, out) -> None:
+    from pathlib import Path
+
+    root = Path(summary["run_dir"])
+    print(f"run directory: {root}")
+    for name, st in summary["stages"].items():
+        if st["status"] == "not applicable":
+            print(f"  {name:<12} not applicable ({st.get('reason')})")
+        else:
+            print(f"  {name:<12} {st['status']:<7} {st['seconds']:8.1f} s")
+    for name in ("trajectory.tum", "mesh.ply", "mesh.glb", "sparse", "report.html"):
+        if (root / name).exists():
+            print(f"  {name:<15} {root / name}")
+    m = summary.get("metrics") or {}
+    parts = []
+    if m.get("ate_rmse_m") is not None:
+        parts.append(f"ATE RMSE {m['ate_rmse_m']:.3f} m ({m.get('align', '')})")
+    if m.get("fscore") is not None:
+        parts.append(f"mesh F-score@{m.get('fscore_threshold_m', 0.02) * 100:.0f}cm {m['fscore']:.3f}")
+    if parts:
+        print("  " + ", ".join(parts))
+
+
+def run(args) -> int:
+    import logging
+    import shlex
+    import sys
+    from pathlib import Path
+
+    from ..pipeline import auto_recipe, run_pipeline
+
+    recording = Path(args.recording)
+    recipe = args.recipe
+    if recipe == "auto":
+        recipe = auto_recipe(recording)
+        logging.getLogger("lowlight_mapper").info("recipe: %s", recipe or "built-in defaults")
+    out = Path(args.out) if args.out else Path("runs") / recording.with_suffix("").name
+    if not recording.exists():
+        from ..errors import InputError
+
+        raise InputError(recording, "no such recording")
+    handler = add_log_file(out / "log.txt")
+    logging.getLogger("lowlight_mapper.commands").info("command: %s", shlex.join(["lowlight-mapper"] + sys.argv[1:]))
+    try:
+        summary = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
+                               overrides=args.overrides, report=not args.no_report)
+    except Exception as e:
+        import traceback
+
+        handler.stream.write(f"run failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
+        handler.flush()
+        raise
+    finally:
+        logging.getLogger("lowlight_mapper").removeHandler(handler)
+        handler.close()
+    print_summary(summary, out)
+    return 0

@@ -1,0 +1,55 @@
+"""``lowlight-mapper train``: unsupervised training of UVLE-Net on a folder of photos."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train UVLE-Net (unsupervised, Eqs. 3-6 of the paper) on a folder of photos")
+    p.add_argument("--data", required=True, help="folder of photographs (e.g. SICE), read as grey")
+    p.add_argument("--out", required=True, help="output weights file (.pt); checkpoints go to OUT.ckpt")
+    p.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
+    p.add_argument("--crop", type=int, default=128, help="random crop side in pixels (default 128)")
+    p.add_argument("--batch", type=int, default=8, help="crops per step (default 8)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (paper: 1e-3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the init and the crops")
+    p.add_argument("--iterations", type=int, default=5, help="maps applied during training, n (paper: 5)")
+    p.add_argument("--update", choices=["bounded", "log"], default="bounded", help="Eq. 2 reading")
+    p.add_argument("--exposure", type=float, default=0.6, help="well-exposedness level E (paper: 0.6)")
+    p.add_argument("--weights", type=float, nargs=3, default=[0.01, 50.0, 100.0], metavar=("W_IDL", "W_ECL", "W_ISL"),
+                   help="Eq. 6 weights (paper: 0.01 50 100); 0 removes a loss")
+    p.add_argument("--fast-fraction", type=float, default=0.5,
+                   help="share of steps that train the downscaled-map fast path (default 0.5)")
+    p.add_argument("--resume", default=None, help="checkpoint to continue from (OUT.ckpt of an earlier run)")
+    p.add_argument("--vgg", default=None, metavar="WEIGHTS.pth",
+                   help="torchvision VGG-16 state dict for the information-difference loss "
+                        "(default: the built-in structure-filter bank, no weights needed)")
+    p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"], help="default cpu")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import os
+
+    from ..enhance.train import TrainConfig, train
+    from ..errors import ConfigError
+
+    threads = os.environ.get("LOWLIGHT_MAPPER_THREADS")
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
+    cfg = TrainConfig(steps=args.steps, crop=args.crop, batch=args.batch, lr=args.lr, seed=args.seed,
+                      iterations=args.iterations, update=args.update, exposure_level=args.exposure,
+                      w_idl=args.weights[0], w_ecl=args.weights[1], w_isl=args.weights[2], vgg=args.vgg,
+                      fast_fraction=args.fast_fraction, checkpoint_every=args.checkpoint_every, device=args.device)
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise ConfigError(f"train: {e}") from None
+    meta = train(cfg, args.data, args.out, resume=args.resume)
+    loss = meta.get("loss_last100", {})
+    print(f"wrote {args.out}: {meta['steps']} steps in {meta['wall_s']:.0f} s on {meta['images']} images; "
+          f"loss (last 100 steps) total {loss.get('total', float('nan')):.3f} "
+          f"ecl {loss.get('ecl', float('nan')):.4f} isl {loss.get('isl', float('nan')):.5f} idl {loss.get('idl', float('nan')):.4f}")
+    return 0

@@ -1,0 +1,260 @@
+"""One entry point for every enhancer: :func:`get_enhancer` (UVLE-Net, classic peers, Zero-DCE).
+
+Methods (``EnhanceConfig.method``):
+
+``uvle`` / ``uvle-fast``
+    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 8) and upsampled
+    bilinearly; the ``iterations`` updates run at full resolution. This is the pipeline default,
+    because full-resolution inference of the net costs hundreds of ms per 640x480 frame on a
+    2-core CPU while the fast path runs at > 100 frames/s with feature metrics within a few per
+    cent (see ``docs/notes/enhance.md``). ``uvle-fast`` is the same path under the name the issue
+    uses; ``--set enhance.downscale=1`` (or ``uvle-full``) gives full-resolution inference.
+``uvle-full``
+    UVLE-Net maps at full resolution (the reference the fast path is measured against).
+``msrcr``, ``lime``, ``clahe``, ``gamma``, ``auto-gamma``, ``none``
+    :mod:`.classic`.
+``zero-dce``, ``zero-dce-pp``
+    :mod:`.peers` with the published weights (from ``weights`` or the shared data).
+
+Every method maps grey to grey; colour frames get the grey gain ``(enhanced + eps) / (grey +
+eps)`` (eps = 2/255, so the gain stays finite near black) applied to their RGB channels, so the
+TSDF mesh is coloured with enhanced colour and every method is treated alike.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import numpy as np
+
+from .config import EnhanceConfig
+
+log = logging.getLogger(__name__)
+
+METHODS = ("uvle", "uvle-fast", "uvle-full", "msrcr", "lime", "clahe", "gamma", "auto-gamma", "none",
+           "zero-dce", "zero-dce-pp")
+GAIN_EPS = 2.0 / 255.0
+
+
+def _to_u8(x: np.ndarray) -> np.ndarray:
+    return np.clip(x * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def apply_gain(color_u8: np.ndarray, grey_u8: np.ndarray, enhanced_f32: np.ndarray) -> np.ndarray:
+    """RGB ``(H, W, 3) uint8`` scaled by the grey gain ``(enhanced + eps) / (grey + eps)``."""
+    g = grey_u8.astype(np.float32) / 255.0
+    gain = (enhanced_f32 + GAIN_EPS) / (g + GAIN_EPS)
+    return _to_u8(color_u8.astype(np.float32) / 255.0 * gain[..., None])
+
+
+def set_threads_from_env() -> None:
+    """Apply ``$LOWLIGHT_MAPPER_THREADS`` (set by ``lowlight-mapper --threads N``) to torch."""
+    n = os.environ.get("LOWLIGHT_MAPPER_THREADS")
+    if n:
+        import torch
+
+        if torch.get_num_threads() != int(n):
+            torch.set_num_threads(int(n))
+
+
+class Enhancer:
+    """Enhances frames; stateful only for temporal smoothing (:meth:`reset` between recordings).
+
+    Attributes: ``name`` (method), ``cfg``; ``last_ms`` time of the last call per frame.
+    """
+
+    def __init__(self, cfg: EnhanceConfig):
+        self.cfg = cfg
+        self.name = cfg.method
+        self.last_ms = 0.0
+
+    # subclasses implement this: list of (H, W) float32 grey in [0, 1] -> list of same
+    def _enhance_grey(self, greys: list[np.ndarray], colors: list[np.ndarray | None]) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget temporal state (call at the start of every recording)."""
+
+    def enhance_f32(self, grey_u8: np.ndarray, color_u8: np.ndarray | None = None) -> np.ndarray:
+        """Enhanced grey as float32 in [0, 1] (no quantisation; for metrics)."""
+        return self._run([grey_u8], [color_u8])[0]
+
+    def _run(self, greys_u8, colors_u8) -> list[np.ndarray]:
+        for g in greys_u8:
+            if g.ndim != 2 or g.dtype != np.uint8:
+                raise ValueError(f"grey frames must be (H, W) uint8, got {g.shape} {g.dtype}")
+        greys = [g.astype(np.float32) / 255.0 for g in greys_u8]
+        colors = [None if c is None else c.astype(np.float32) / 255.0 for c in colors_u8]
+        return self._enhance_grey(greys, colors)
+
+    def enhance(self, grey_u8: np.ndarray, color_u8: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Enhance one frame.
+
+        Args:
+            grey_u8: ``(H, W) uint8``. color_u8: ``(H, W, 3) uint8`` RGB of the same frame, or None.
+
+        Returns:
+            ``(grey_u8, color_u8 or None)`` enhanced, same shapes.
+        """
+        return self.enhance_batch([grey_u8], None if color_u8 is None else [color_u8])[0]
+
+    def enhance_batch(self, greys_u8: list[np.ndarray], colors_u8: list[np.ndarray | None] | None = None
+                      ) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Enhance frames in order (one inference batch for the networks)."""
+        if colors_u8 is None:
+            colors_u8 = [None] * len(greys_u8)
+        t0 = time.perf_counter()
+        outs = self._run(greys_u8, colors_u8)
+        res = []
+        for g, c, e in zip(greys_u8, colors_u8, outs):
+            res.append((_to_u8(e), None if c is None else apply_gain(c, g, e)))
+        self.last_ms = (time.perf_counter() - t0) * 1000.0 / max(1, len(greys_u8))
+        return res
+
+
+class ClassicEnhancer(Enhancer):
+    def __init__(self, cfg: EnhanceConfig):
+        super().__init__(cfg)
+        from . import classic
+
+        m = cfg.method
+        if m == "gamma":
+            self.fn = lambda g, c: classic.gamma(g, cfg.gamma)
+        elif m == "clahe":
+            self.fn = lambda g, c: classic.clahe(g, cfg.clahe_clip, cfg.clahe_tiles)
+        else:
+            f = classic.CLASSIC[m]
+            self.fn = lambda g, c: f(g, color=c)
+
+    def _enhance_grey(self, greys, colors):
+        return [self.fn(g, c) for g, c in zip(greys, colors)]
+
+
+def _torch_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        from ..errors import ConfigError
+
+        raise ConfigError("enhance.device: cuda requested but no CUDA device is available")
+    return torch.device(name)
+
+
+def _stack(greys: list[np.ndarray], dev):
+    import torch
+
+    return torch.from_numpy(np.stack(greys)[:, None]).to(dev)
+
+
+class UVLEEnhancer(Enhancer):
+    """UVLE-Net; ``downscale`` > 1 = fast path. Temporal smoothing = EMA of the (low-res) maps."""
+
+    def __init__(self, cfg: EnhanceConfig, downscale: int | None = None, net=None):
+        super().__init__(cfg)
+        from .uvle import load_weights
+
+        set_threads_from_env()
+        self.dev = _torch_device(cfg.device)
+        if net is None:
+            net, self.meta = load_weights(cfg.weights)
+        else:
+            self.meta = {}
+        self.net = net.to(self.dev).eval()
+        self.downscale = cfg.downscale if downscale is None else downscale
+        self._prev = None  # smoothed maps of the previous frame
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def maps_lowres(self, x):
+        """``(B, n, h, w)`` maps at the estimation resolution for ``(B, 1, H, W)`` input."""
+        import torch.nn.functional as F
+
+        n = self.cfg.iterations
+        if self.downscale > 1:
+            h, w = x.shape[-2:]
+            hs, ws = max(1, round(h / self.downscale)), max(1, round(w / self.downscale))
+            x = F.interpolate(x, size=(hs, ws), mode="area")
+        return self.net.maps(x)[:, :n]
+
+    def _enhance_grey(self, greys, colors):
+        import torch
+        import torch.nn.functional as F
+
+        from .uvle import apply_maps
+
+        out: list[np.ndarray] = []
+        # frames of one size form one batch
+        i = 0
+        while i < len(greys):
+            j = i + 1
+            while j < len(greys) and greys[j].shape == greys[i].shape:
+                j += 1
+            with torch.inference_mode():
+                x = _stack(greys[i:j], self.dev)
+                maps = self.maps_lowres(x)
+                a = self.cfg.temporal_smoothing
+                if a > 0:
+                    sm = []
+                    for b in range(maps.shape[0]):
+                        m = maps[b : b + 1]
+                        if self._prev is not None and self._prev.shape == m.shape:
+                            m = a * self._prev + (1.0 - a) * m
+                        self._prev = m
+                        sm.append(m)
+                    maps = torch.cat(sm, 0)
+                if maps.shape[-2:] != x.shape[-2:]:
+                    maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
+                y = apply_maps(x, maps, self.cfg.iterations, self.cfg.update)
+            out += list(y[:, 0].float().cpu().numpy())
+            i = j
+        return out
+
+
+class PeerEnhancer(Enhancer):
+    """Zero-DCE / Zero-DCE++ (grey fed as three equal channels; the output's channel mean is used)."""
+
+    def __init__(self, cfg: EnhanceConfig):
+        super().__init__(cfg)
+        from .peers import load_peer
+
+        set_threads_from_env()
+        self.dev = _torch_device(cfg.device)
+        # Zero-DCE++ estimates its map at 1/downscale like our fast path (authors' default 12)
+        scale = max(1, cfg.downscale) if cfg.method == "zero-dce-pp" else 1
+        self.net = load_peer(cfg.method, cfg.weights, scale_factor=scale).to(self.dev)
+
+    def _enhance_grey(self, greys, colors):
+        import torch
+
+        out = []
+        with torch.inference_mode():
+            for g in greys:  # full-resolution nets: one frame at a time bounds the memory
+                x = torch.from_numpy(g)[None, None].to(self.dev).expand(1, 3, -1, -1).contiguous()
+                y = self.net(x).clamp(0.0, 1.0).mean(1)[0]
+                out.append(y.float().cpu().numpy())
+        return out
+
+
+def get_enhancer(cfg: EnhanceConfig) -> Enhancer:
+    """The enhancer for ``cfg.method`` (raises ConfigError for an unknown method)."""
+    from ..errors import ConfigError
+
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise ConfigError(f"enhance: {e}") from None
+    m = cfg.method
+    if m not in METHODS:
+        raise ConfigError(f"enhance.method: unknown method {m!r} (known: {', '.join(METHODS)})")
+    if m in ("uvle", "uvle-fast"):
+        return UVLEEnhancer(cfg)
+    if m == "uvle-full":
+        return UVLEEnhancer(cfg, downscale=1)
+    if m in ("zero-dce", "zero-dce-pp"):
+        return PeerEnhancer(cfg)
+    return ClassicEnhancer(cfg)

@@ -1,0 +1,211 @@
+"""Unsupervised training of UVLE-Net (paper Sec. 4.1): Adam, lr 1e-3, losses of Eq. 6.
+
+Data: a folder of photographs (any exposure; the paper uses SICE), read as grey. Each step takes a
+batch of random crops, seeded per step (``numpy.random.default_rng([seed, step])``) so that a
+resumed run draws exactly the crops an uninterrupted run would have.
+
+Scale mix (``fast_fraction``): with that probability a step trains the *fast path* instead: a
+crop ``fast_crop_factor`` times larger is enhanced with maps estimated at 1/f (f drawn from
+``fast_downscales``) and upsampled bilinearly, and the losses are computed on the full-resolution
+result (smoothness on the low-resolution maps the net produced). This keeps the net's maps
+consistent across input scales, which the ``uvle-fast`` inference path relies on. Everything else
+is the paper's recipe.
+
+Checkpoints (``CKPT``) hold state dicts only: ``{"model", "optim", "step", "config"}`` loaded with
+``weights_only=True``; the final weights are written with :func:`uvle.save_weights`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".JPG", ".PNG", ".JPEG")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (defaults: the paper's, with crop/steps sized for a CPU)."""
+
+    steps: int = 2000  # optimiser steps
+    crop: int = 128  # random crop side, pixels
+    batch: int = 8  # crops per step
+    lr: float = 1e-3  # Adam learning rate (paper: 1e-3)
+    seed: int = 0  # seeds init and crops
+    iterations: int = 5  # n maps applied during training (paper: 5)
+    update: str = "bounded"  # Eq. 2 reading
+    exposure_level: float = 0.6  # E of Eq. 4 (paper: 0.6)
+    patch: int = 16  # Eq. 4 patch size
+    w_idl: float = 0.01  # Eq. 6 weights (paper: 0.01, 50, 100); 0 removes a loss
+    w_ecl: float = 50.0
+    w_isl: float = 100.0
+    vgg: str | None = None  # torchvision VGG-16 state dict; None = built-in structure features
+    fast_fraction: float = 0.5  # share of steps that train the downscaled-map (fast) path
+    fast_downscales: tuple[int, ...] = (4, 8)
+    fast_crop_factor: int = 2  # fast-path steps use crops this many times larger
+    checkpoint_every: int = 200  # steps between checkpoints (0 = only at the end)
+    device: str = "cpu"  # cpu | cuda | auto
+    max_images: int | None = None  # use only the first N images (tests)
+    extra: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.steps < 0 or self.crop < 16 or self.batch < 1:
+            raise ValueError("steps >= 0, crop >= 16 and batch >= 1 required")
+        if not 0 <= self.iterations <= 8:
+            raise ValueError("iterations must be in 0..8")
+        if not 0.0 <= self.fast_fraction <= 1.0:
+            raise ValueError("fast_fraction must be in [0, 1]")
+
+
+def load_grey_images(folder: str | Path, max_images: int | None = None, min_side: int = 16) -> list[np.ndarray]:
+    """Every image in ``folder`` (sorted, recursive) as grey uint8 arrays."""
+    import cv2
+
+    from ..errors import InputError
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "training data folder not found")
+    files = sorted(p for p in folder.rglob("*") if p.suffix in IMAGE_EXTS and p.is_file())
+    if max_images:
+        files = files[:max_images]
+    imgs = []
+    for p in files:
+        im = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if im is None:
+            log.warning("%s: unreadable image, skipped", p)
+            continue
+        if min(im.shape) >= min_side:
+            imgs.append(im)
+    if not imgs:
+        raise InputError(folder, "no readable images (jpg/png/bmp/tif) in the training folder")
+    return imgs
+
+
+def sample_batch(images: list[np.ndarray], rng: np.random.Generator, crop: int, batch: int) -> np.ndarray:
+    """``(batch, 1, crop, crop)`` float32 in [0, 1]; images smaller than ``crop`` are upscaled."""
+    import cv2
+
+    out = np.empty((batch, 1, crop, crop), np.float32)
+    for b in range(batch):
+        im = images[int(rng.integers(len(images)))]
+        h, w = im.shape
+        if min(h, w) < crop:
+            s = crop / min(h, w)
+            im = cv2.resize(im, (max(crop, round(w * s)), max(crop, round(h * s))), interpolation=cv2.INTER_LINEAR)
+            h, w = im.shape
+        y = int(rng.integers(h - crop + 1))
+        x = int(rng.integers(w - crop + 1))
+        c = im[y : y + crop, x : x + crop]
+        if rng.random() < 0.5:
+            c = c[:, ::-1]
+        out[b, 0] = c.astype(np.float32) / 255.0
+    return out
+
+
+def _device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def train(cfg: TrainConfig, data: str | Path, out: str | Path, resume: str | Path | None = None,
+          on_step=None) -> dict:
+    """Train UVLE-Net on the photos in ``data`` and write versioned weights to ``out``.
+
+    ``on_step(step, parts)`` is called after every step (progress/ablation hooks). Returns a
+    summary dict (steps, wall time, last/mean loss parts). Checkpoints go to ``out`` + ``.ckpt``.
+    """
+    import torch
+
+    from ..errors import InputError
+    from ..progress import progress
+    from .losses import LossWeights, StructureFeatures, UVLELoss, VGG16Features
+    from .uvle import UVLENet, apply_maps, estimate_maps_fast, save_weights
+
+    cfg.validate()
+    out = Path(out)
+    ckpt_path = out.with_name(out.name + ".ckpt")
+    dev = _device(cfg.device)
+    images = load_grey_images(data, cfg.max_images)
+    log.info("training UVLE-Net on %d images from %s (%d steps, crop %d, batch %d, %s)",
+             len(images), data, cfg.steps, cfg.crop, cfg.batch, dev)
+
+    torch.manual_seed(cfg.seed)
+    net = UVLENet().to(dev)
+    content = VGG16Features.from_file(cfg.vgg) if cfg.vgg else StructureFeatures()
+    crit = UVLELoss(LossWeights(cfg.w_idl, cfg.w_ecl, cfg.w_isl), cfg.exposure_level, cfg.patch, content).to(dev)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    start = 0
+    if resume:
+        resume = Path(resume)
+        if not resume.is_file():
+            raise InputError(resume, "checkpoint not found")
+        try:
+            ck = torch.load(resume, map_location=dev, weights_only=True)
+            net.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optim"])
+            start = int(ck["step"])
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise InputError(resume, f"not a UVLE-Net training checkpoint ({type(e).__name__}: {e})") from None
+        log.info("resumed from %s at step %d", resume, start)
+
+    def save_ckpt(step: int) -> None:
+        tmp = ckpt_path.with_name(ckpt_path.name + ".tmp")
+        ckpt_path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"model": net.state_dict(), "optim": opt.state_dict(), "step": step,
+                    "config": {k: v for k, v in asdict(cfg).items() if k != "extra"}}, tmp)
+        tmp.replace(ckpt_path)
+
+    t0 = time.time()
+    hist: list[dict] = []
+    net.train()
+    for step in progress(range(start, cfg.steps), total=cfg.steps - start, desc="train UVLE-Net", unit="step"):
+        rng = np.random.default_rng([cfg.seed, step])
+        fast = rng.random() < cfg.fast_fraction
+        if fast:
+            f = int(rng.choice(cfg.fast_downscales))
+            x = torch.from_numpy(sample_batch(images, rng, cfg.crop * cfg.fast_crop_factor, cfg.batch)).to(dev)
+            small = torch.nn.functional.interpolate(x, scale_factor=1.0 / f, mode="area")
+            maps_small = net.maps(small)
+            maps = torch.nn.functional.interpolate(maps_small, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            y = apply_maps(x, maps, cfg.iterations, cfg.update)
+            smooth_maps = maps_small[:, : cfg.iterations]
+        else:
+            x = torch.from_numpy(sample_batch(images, rng, cfg.crop, cfg.batch)).to(dev)
+            maps = net.maps(x)
+            y = apply_maps(x, maps, cfg.iterations, cfg.update)
+            smooth_maps = maps[:, : cfg.iterations]
+        loss, parts = crit(y, x, smooth_maps)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        parts["fast"] = bool(fast)
+        hist.append(parts)
+        if on_step is not None:
+            on_step(step, parts)
+        if step % 100 == 0:
+            log.info("step %d/%d loss %.3f (ecl %.4f isl %.5f idl %.4f) %.0f s", step, cfg.steps, parts["total"],
+                     parts["ecl"], parts["isl"], parts["idl"], time.time() - t0)
+        if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0:
+            save_ckpt(step + 1)
+    wall = time.time() - t0
+    if cfg.steps > start or not ckpt_path.exists():
+        save_ckpt(cfg.steps)
+    tail = hist[-100:] if hist else []
+    mean = {k: float(np.mean([h[k] for h in tail])) for k in ("idl", "ecl", "isl", "total")} if tail else {}
+    meta = {"steps": cfg.steps, "resumed_from": start, "wall_s": round(wall, 1), "images": len(images),
+            "data": str(data), "content_loss": "vgg16-relu3_3" if cfg.vgg else "structure-bank",
+            "loss_last100": mean, "config": {k: (list(v) if isinstance(v, tuple) else v)
+                                             for k, v in asdict(cfg).items() if k not in ("extra", "vgg")}}
+    save_weights(net.cpu(), out, meta)
+    log.info("wrote %s (%.0f s)", out, wall)
+    return meta

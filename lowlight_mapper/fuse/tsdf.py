@@ -1,0 +1,227 @@
+"""TSDF fusion with Open3D's tensor ``VoxelBlockGrid`` (CPU, CUDA when present).
+
+The legacy ``ScalableTSDFVolume`` returns empty meshes with Open3D 0.20 on these machines, so
+only the tensor API is used. Memory grows with the scanned volume (allocated 16^3-voxel blocks),
+not with the number of frames: frames are integrated one at a time and dropped.
+
+Block allocation is checked on every frame: the blocks a frame touches
+(``compute_unique_block_coordinates``) are compared against the hash map's free capacity and the
+map is grown (``reserve``) before integration; after integration every touched block is looked up
+again and any block that did not make it into the map is counted (``lost_blocks`` in the stats)
+and warned about, so a full map can never drop geometry silently.
+
+Example::
+
+    vol = TSDFVolume(voxel_size=0.02, depth_max=4.0)
+    for depth_m, color_u8, world_from_cam in frames:
+        vol.integrate(depth_m, intrinsics.K, world_from_cam, color_u8)
+    mesh = vol.extract_mesh(weight_threshold=3.0)   # open3d.geometry.TriangleMesh (legacy)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def filter_depth(depth_m: np.ndarray, depth_min: float, depth_max: float, edge_filter_m: float) -> np.ndarray:
+    """Drop invalid, out-of-range and flying pixels; returns a float32 copy (0 = invalid).
+
+    A pixel is a flying pixel when the depth range (max - min over valid pixels) of its 3x3
+    neighbourhood exceeds ``edge_filter_m * max(1, z)``: at a depth edge the sensor interpolates
+    between foreground and background and those points float in the air. The threshold grows with
+    depth beyond 1 m so that slanted planes far away (whose depth changes by a few centimetres per
+    pixel) survive. ``edge_filter_m = 0`` turns the edge filter off.
+    """
+    import cv2
+
+    d = np.asarray(depth_m, dtype=np.float32)
+    valid = np.isfinite(d) & (d >= depth_min) & (d <= depth_max) & (d > 0)
+    out = np.where(valid, d, 0.0).astype(np.float32)
+    if edge_filter_m > 0:
+        kernel = np.ones((3, 3), np.uint8)
+        dmax = cv2.dilate(out, kernel)
+        dmin = cv2.erode(np.where(valid, out, np.float32(1e6)), kernel)
+        flying = valid & ((dmax - dmin) > edge_filter_m * np.maximum(out, 1.0))
+        out[flying] = 0.0
+    return out
+
+
+def resolve_device(device: str = "auto"):
+    """``auto`` -> CUDA:0 when Open3D was built with CUDA and a GPU is present, else CPU:0."""
+    import open3d.core as o3c
+
+    if device == "cuda" or (device == "auto" and o3c.cuda.is_available()):
+        if not o3c.cuda.is_available():
+            log.warning("fuse.device = cuda but Open3D has no CUDA device here; using the CPU")
+            return o3c.Device("CPU:0")
+        return o3c.Device("CUDA:0")
+    return o3c.Device("CPU:0")
+
+
+class TSDFVolume:
+    """A growing TSDF volume (tsdf, weight and optional colour per voxel) on one device."""
+
+    def __init__(
+        self,
+        voxel_size: float = 0.02,
+        trunc_voxels: float = 4.0,
+        depth_min: float = 0.15,
+        depth_max: float = 4.0,
+        block_resolution: int = 16,
+        block_count: int = 2000,
+        edge_filter_m: float = 0.1,
+        with_color: bool = True,
+        device: str = "auto",
+    ):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self.voxel_size = float(voxel_size)
+        self.trunc_voxels = float(trunc_voxels)
+        self.depth_min = float(depth_min)
+        self.depth_max = float(depth_max)
+        self.block_resolution = int(block_resolution)
+        self.edge_filter_m = float(edge_filter_m)
+        self.with_color = bool(with_color)
+        self.device = resolve_device(device)
+        names, dtypes, channels = ["tsdf", "weight"], [o3c.float32, o3c.float32], [1, 1]
+        if with_color:
+            names.append("color")
+            dtypes.append(o3c.float32)
+            channels.append(3)
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=tuple(names), attr_dtypes=tuple(dtypes), attr_channels=tuple(channels),
+            voxel_size=self.voxel_size, block_resolution=self.block_resolution,
+            block_count=int(block_count), device=self.device,
+        )
+        self.frames = 0
+        self.lost_blocks = 0
+        self.grown = 0
+        self.valid_pixels = 0
+        self.filtered_pixels = 0
+        self.seconds = 0.0
+        self._warned_lost = False
+
+    # ---- integration ---------------------------------------------------------------------------
+    def integrate(self, depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
+                  color_u8: np.ndarray | None = None) -> int:
+        """Integrate one depth frame (metres, 0 = invalid) seen from ``world_from_cam``.
+
+        ``color_u8`` (H, W, 3) RGB is resized to the depth image when its size differs. Returns the
+        number of blocks the frame touched.
+        """
+        import cv2
+        import open3d as o3d
+        import open3d.core as o3c
+
+        t0 = time.perf_counter()
+        d = filter_depth(depth_m, self.depth_min, self.depth_max, self.edge_filter_m)
+        n_valid = int(np.count_nonzero(d))
+        self.valid_pixels += n_valid
+        self.filtered_pixels += int(np.count_nonzero(np.asarray(depth_m) > 0)) - n_valid
+        if n_valid == 0:
+            self.frames += 1
+            self.seconds += time.perf_counter() - t0
+            return 0
+        h, w = d.shape
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(d)).to(self.device)
+        intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
+        extr = o3c.Tensor(np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64)))
+        coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, 1.0, self.depth_max,
+                                                           self.trunc_voxels)
+        n_blocks = int(coords.shape[0])
+        hm = self.vbg.hashmap()
+        if hm.size() + n_blocks > hm.capacity():
+            new_cap = max(2 * hm.capacity(), hm.size() + 2 * n_blocks)
+            log.debug("TSDF hash map: %d of %d blocks used, %d needed; growing to %d",
+                      hm.size(), hm.capacity(), n_blocks, new_cap)
+            hm.reserve(new_cap)
+            self.grown += 1
+        if self.with_color:
+            if color_u8 is None:
+                c = np.full((h, w, 3), 0.5, np.float32)
+            else:
+                c = np.asarray(color_u8)
+                if c.ndim == 2:
+                    c = np.repeat(c[:, :, None], 3, axis=2)
+                if c.shape[:2] != (h, w):
+                    c = cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
+                c = c.astype(np.float32) * np.float32(1.0 / 255.0)
+            color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
+            self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, 1.0, self.depth_max,
+                               self.trunc_voxels)
+        else:
+            self.vbg.integrate(coords, depth_img, intr, extr, 1.0, self.depth_max, self.trunc_voxels)
+        # every touched block must now be in the map; count any that is not
+        _, found = hm.find(coords)
+        missing = n_blocks - int(found.to(o3c.int64).sum().item())
+        if missing:
+            self.lost_blocks += missing
+            if not self._warned_lost:
+                log.warning("TSDF hash map full: %d blocks of frame %d could not be allocated "
+                            "(raise fuse.block_count)", missing, self.frames)
+                self._warned_lost = True
+        self.frames += 1
+        self.seconds += time.perf_counter() - t0
+        return n_blocks
+
+    # ---- queries -------------------------------------------------------------------------------
+    @property
+    def blocks(self) -> int:
+        return int(self.vbg.hashmap().size())
+
+    @property
+    def capacity(self) -> int:
+        return int(self.vbg.hashmap().capacity())
+
+    @property
+    def voxels(self) -> int:
+        return self.blocks * self.block_resolution ** 3
+
+    def extract_mesh(self, weight_threshold: float = 3.0):
+        """Marching-cubes mesh (legacy ``open3d.geometry.TriangleMesh``, vertex colours in [0, 1])."""
+        import open3d as o3d
+
+        if self.blocks == 0:
+            return o3d.geometry.TriangleMesh()
+        m = self.vbg.extract_triangle_mesh(float(weight_threshold)).to_legacy()
+        if not self.with_color:
+            m.vertex_colors = o3d.utility.Vector3dVector()
+        else:
+            cols = np.asarray(m.vertex_colors)
+            if len(cols):
+                m.vertex_colors = o3d.utility.Vector3dVector(np.clip(cols, 0.0, 1.0))
+        return m
+
+    def extract_point_cloud(self, weight_threshold: float = 3.0):
+        """Zero-crossing points with normals and colours (legacy ``open3d.geometry.PointCloud``)."""
+        import open3d as o3d
+
+        if self.blocks == 0:
+            return o3d.geometry.PointCloud()
+        p = self.vbg.extract_point_cloud(float(weight_threshold)).to_legacy()
+        if len(p.colors):
+            p.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(p.colors), 0.0, 1.0))
+        return p
+
+    def stats(self) -> dict:
+        ms = 1000.0 * self.seconds / self.frames if self.frames else float("nan")
+        return {
+            "frames_integrated": self.frames,
+            "blocks": self.blocks,
+            "block_capacity": self.capacity,
+            "voxels": self.voxels,
+            "lost_blocks": self.lost_blocks,
+            "hashmap_grown": self.grown,
+            "integrate_ms_per_frame": round(ms, 3),
+            "depth_pixels_used": self.valid_pixels,
+            "depth_pixels_filtered": self.filtered_pixels,
+            "device": str(self.device),
+            "voxel_size": self.voxel_size,
+            "trunc_m": self.voxel_size * self.trunc_voxels,
+        }

@@ -1,0 +1,295 @@
+"""Loop closure: revisits among keyframes far apart in time, verified geometrically, and a pose graph.
+
+1. Appearance: every keyframe's enhanced grey frame (FrameStore) gets a small global descriptor
+   (a blurred, normalised thumbnail) and ORB features. Keyframes at least
+   ``cfg.loop_min_gap_keyframes`` apart are candidates; the ``cfg.loop_candidates`` most similar
+   earlier keyframes of each keyframe are verified.
+2. Geometry: ORB matches (mutual, ratio test) -> fundamental-matrix RANSAC -> PnP RANSAC with the
+   matched points' depth in the older keyframe (the recording's depth when a Sequence with depth
+   is given, else the depth of the nearest sparse-model points seen there). A loop needs
+   ``cfg.loop_min_inliers`` PnP inliers; it yields the relative pose and the inlier matches.
+3. :func:`optimise_pose_graph`: SE(3) pose graph (odometry edges from the current keyframe poses,
+   loop edges from PnP, robust loss) moves the keyframes so the loop closes; the refine stage then
+   rebuilds the model with the loop matches as shared tracks and bundle-adjusts again.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import Intrinsics, invert_pose, so3_exp, so3_log
+from .config import RefineConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Loop:
+    """A verified revisit: keyframe ``b`` (later) sees what keyframe ``a`` (earlier) saw."""
+
+    kf_a: int
+    kf_b: int
+    inliers: int
+    similarity: float
+    a_from_b: np.ndarray  # (4, 4) relative pose: world_from_cam_a^-1 @ world_from_cam_b
+    uv_a: np.ndarray  # (n, 2) inlier matches
+    uv_b: np.ndarray
+    depth_a: np.ndarray  # (n,) depth used at a (metres in the model's scale)
+    depth_is_measured: bool = False  # depth_a from the recording's depth images (not the sparse model)
+
+
+@dataclass
+class _KfFeatures:
+    kps: np.ndarray  # (n, 2)
+    desc: np.ndarray | None  # (n, 32) uint8
+    glob: np.ndarray  # global descriptor
+
+
+def _features(grey: np.ndarray, n_features: int) -> _KfFeatures:
+    import cv2
+
+    orb = cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+    kps, desc = orb.detectAndCompute(grey, None)
+    pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+    small = cv2.resize(cv2.GaussianBlur(grey, (0, 0), 2.0), (40, 30), interpolation=cv2.INTER_AREA).astype(np.float64)
+    g = small.ravel() - small.mean()
+    g /= np.linalg.norm(g) + 1e-9
+    return _KfFeatures(pts, desc, g)
+
+
+def _match(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+    """Mutual nearest neighbours with Lowe's ratio test: (n, 2) index pairs."""
+    import cv2
+
+    if d1 is None or d2 is None or len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    m12 = bf.knnMatch(d1, d2, k=2)
+    m21 = bf.match(d2, d1)
+    back = {m.queryIdx: m.trainIdx for m in m21}
+    out = [(m[0].queryIdx, m[0].trainIdx) for m in m12
+           if len(m) == 2 and m[0].distance < ratio * m[1].distance and back.get(m[0].trainIdx) == m[0].queryIdx]
+    return np.array(out, np.int64).reshape(-1, 2)
+
+
+class SparseDepth:
+    """Depth at arbitrary pixels of a keyframe from the sparse model's points seen there (or the real depth image)."""
+
+    def __init__(self, intr: Intrinsics, kf_world_from_cam: np.ndarray, points_xyz: np.ndarray, points_kf: list[np.ndarray],
+                 depth_loader=None, radius_px: float = 12.0):
+        self.intr = intr
+        self.poses = kf_world_from_cam
+        self.points_xyz = points_xyz
+        self.points_kf = points_kf  # per keyframe: indices of points seen there
+        self.depth_loader = depth_loader  # keyframe index -> (H, W) depth_m registered to the image, or None
+        self._cache: dict[int, np.ndarray | None] = {}
+        self.radius = radius_px
+
+    def __call__(self, k: int, uv: np.ndarray) -> np.ndarray:
+        if self.depth_loader is not None and k not in self._cache:
+            self._cache[k] = self.depth_loader(k)
+        d = self._cache.get(k)
+        if d is not None:
+            x = np.clip(np.round(uv[:, 0]).astype(int), 0, d.shape[1] - 1)
+            y = np.clip(np.round(uv[:, 1]).astype(int), 0, d.shape[0] - 1)
+            return d[y, x].astype(np.float64)
+        from scipy.spatial import cKDTree
+
+        ids = self.points_kf[k]
+        if len(ids) < 3:
+            return np.zeros(len(uv))
+        cfw = invert_pose(self.poses[k])
+        pc = self.points_xyz[ids] @ cfw[:3, :3].T + cfw[:3, 3]
+        ok = pc[:, 2] > 1e-6
+        pc = pc[ok]
+        proj = self.intr.project(pc)
+        tree = cKDTree(proj)
+        dist, nn = tree.query(uv, k=3, distance_upper_bound=self.radius)
+        out = np.zeros(len(uv))
+        for i in range(len(uv)):
+            good = np.isfinite(dist[i])
+            if good.sum() >= 2:
+                z = pc[nn[i][good], 2]
+                if z.max() - z.min() < 0.1 * z.mean():  # neighbours agree: a smooth surface
+                    w = 1.0 / (dist[i][good] + 1.0)
+                    out[i] = float((w * z).sum() / w.sum())
+        return out
+
+
+def detect_loops(
+    intr: Intrinsics,
+    kf_frames: np.ndarray,
+    kf_segment: np.ndarray,
+    kf_world_from_cam: np.ndarray,
+    load_grey,
+    depth_at: SparseDepth,
+    cfg: RefineConfig,
+    seed: int = 0,
+) -> list[Loop]:
+    """Find and verify revisits (see the module docstring). ``load_grey(frame_index) -> (H, W) uint8 or None``."""
+    import cv2
+
+    K = len(kf_frames)
+    feats: list[_KfFeatures | None] = []
+    for f in kf_frames:
+        g = load_grey(int(f))
+        feats.append(None if g is None else _features(g, cfg.loop_features))
+    have = np.array([f is not None for f in feats])
+    if have.sum() < 2:
+        log.info("loop closure: no keyframe images, skipped")
+        return []
+    G = np.stack([f.glob if f is not None else np.zeros_like(next(x for x in feats if x is not None).glob)
+                  for f in feats])
+    sim = G @ G.T
+    Kcv = intr.K
+    loops: list[Loop] = []
+    cv2.setRNGSeed(seed)
+    for b in range(K):
+        if not have[b]:
+            continue
+        cand = np.array([a for a in range(K) if have[a] and (b - a >= cfg.loop_min_gap_keyframes
+                                                              or (kf_segment[a] != kf_segment[b] and a < b))])
+        if len(cand) == 0:
+            continue
+        # similarity threshold relative to the keyframe's recent neighbours (what "looks alike" means here)
+        near = [a for a in range(max(0, b - 3), b) if have[a]]
+        ref = float(np.median(sim[b, near])) if near else 0.0
+        best = cand[np.argsort(-sim[b, cand])[: cfg.loop_candidates]]
+        accepted = 0
+        for a in best:
+            if sim[b, a] < 0.5 * ref:
+                continue
+            loop = _verify(intr, Kcv, int(a), b, feats[a], feats[b], depth_at, cfg, float(sim[b, a]))
+            if loop is not None:
+                loops.append(loop)
+                accepted += 1
+                if accepted >= cfg.loop_max_per_keyframe:
+                    break
+    log.info("loop closure: %d verified loops among %d keyframes", len(loops), K)
+    return loops
+
+
+def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: RefineConfig, similarity: float):
+    import cv2
+
+    m = _match(fa.desc, fb.desc)
+    if len(m) < cfg.loop_min_inliers:
+        return None
+    pa, pb = fa.kps[m[:, 0]], fb.kps[m[:, 1]]
+    F, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, cfg.loop_pnp_threshold_px, 0.999)
+    if F is None or mask is None or int(mask.sum()) < cfg.loop_min_inliers:
+        return None
+    keep = mask.ravel().astype(bool)
+    pa, pb = pa[keep], pb[keep]
+    da = depth_at(a, pa)
+    ok = (da > cfg.depth_min_m) & (da < cfg.depth_max_m)
+    if ok.sum() < cfg.loop_min_inliers:
+        return None
+    Xa = intr.backproject(pa[ok], da[ok])
+    res = cv2.solvePnPRansac(Xa, pb[ok], Kcv, None, reprojectionError=cfg.loop_pnp_threshold_px, iterationsCount=500,
+                             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    success, rvec, tvec, inl = res
+    if not success or inl is None or len(inl) < cfg.loop_min_inliers:
+        return None
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(Xa[inl], pb[ok][inl], Kcv, None, rvec, tvec)
+    b_from_a = np.eye(4)
+    b_from_a[:3, :3] = cv2.Rodrigues(rvec)[0]
+    b_from_a[:3, 3] = tvec.ravel()
+    idx = np.nonzero(ok)[0][inl]
+    return Loop(a, b, int(len(inl)), similarity, invert_pose(b_from_a), pa[idx], pb[idx], da[idx])
+
+
+# --------------------------------------------------------------------------------------------
+# pose graph
+# --------------------------------------------------------------------------------------------
+
+
+def optimise_pose_graph(
+    kf_world_from_cam: np.ndarray,
+    odometry: list[tuple[int, int, np.ndarray]],
+    loops: list[tuple[int, int, np.ndarray]],
+    sigma_rot_deg: float = 0.5,
+    sigma_trans_m: float = 0.02,
+    loop_sigma_scale: float = 1.0,
+    fixed: int = 0,
+) -> np.ndarray:
+    """SE(3) pose-graph optimisation; edges ``(i, j, i_from_j)``; returns the new (K, 4, 4) poses.
+
+    Poses are ``T_k = T0_k @ exp(x_k)``; residual of an edge: ``log(Z^-1 T_i^-1 T_j)`` weighted by
+    the sigmas; loop edges go through a soft-L1 loss so one wrong loop cannot bend the walk. Node
+    ``fixed`` stays where it is (the gauge).
+    """
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    T0 = np.asarray(kf_world_from_cam, np.float64)
+    K = len(T0)
+    edges = [(i, j, Z, 1.0) for i, j, Z in odometry] + [(i, j, Z, loop_sigma_scale) for i, j, Z in loops]
+    if not loops:
+        return T0.copy()
+    E = len(edges)
+    ei = np.array([e[0] for e in edges])
+    ej = np.array([e[1] for e in edges])
+    Zinv = invert_pose(np.stack([e[2] for e in edges]))
+    wr = 1.0 / (np.radians(sigma_rot_deg) * np.array([e[3] for e in edges]))
+    wt = 1.0 / (sigma_trans_m * np.array([e[3] for e in edges]))
+    free = np.array([k for k in range(K) if k != fixed])
+    col = -np.ones(K, np.int64)
+    col[free] = np.arange(len(free))
+
+    def poses(x):
+        X = np.zeros((K, 6))
+        X[free] = x.reshape(-1, 6)
+        D = np.tile(np.eye(4), (K, 1, 1))
+        D[:, :3, :3] = Rotation.from_rotvec(X[:, :3]).as_matrix()
+        D[:, :3, 3] = X[:, 3:]
+        return T0 @ D
+
+    def resid(x):
+        T = poses(x)
+        Rel = Zinv @ invert_pose(T[ei]) @ T[ej]
+        r_rot = Rotation.from_matrix(Rel[:, :3, :3]).as_rotvec() * wr[:, None]
+        r_t = Rel[:, :3, 3] * wt[:, None]
+        return np.concatenate([r_rot, r_t], 1).ravel()
+
+    S = lil_matrix((6 * E, 6 * len(free)), dtype=np.int8)
+    for e in range(E):
+        for node in (ei[e], ej[e]):
+            c = col[node]
+            if c >= 0:
+                S[6 * e:6 * e + 6, 6 * c:6 * c + 6] = 1
+    n_odo = len(odometry)
+    r0 = resid(np.zeros(6 * len(free)))
+    loss = "soft_l1"
+    sol = least_squares(resid, np.zeros(6 * len(free)), jac_sparsity=S.tocsr(), method="trf", loss=loss, f_scale=3.0,
+                        x_scale="jac", max_nfev=50)
+    r1 = sol.fun
+    log.info("pose graph: %d keyframes, %d odometry + %d loop edges, cost %.1f -> %.1f", K, n_odo, len(loops),
+             0.5 * float((r0 ** 2).sum()), 0.5 * float((r1 ** 2).sum()))
+    return poses(sol.x)
+
+
+def odometry_edges(kf_world_from_cam: np.ndarray, kf_segment: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
+    """Consecutive keyframes of the same segment, with their current relative pose."""
+    T = kf_world_from_cam
+    return [(k, k + 1, invert_pose(T[k]) @ T[k + 1]) for k in range(len(T) - 1) if kf_segment[k] == kf_segment[k + 1]]
+
+
+def loop_edges_consistent(loops: list[Loop], kf_world_from_cam: np.ndarray, max_rot_deg: float = 30.0) -> list[Loop]:
+    """Drop loops whose relative rotation disagrees grossly with the current estimate (rotation drifts slowly)."""
+    out = []
+    for lp in loops:
+        cur = invert_pose(kf_world_from_cam[lp.kf_a]) @ kf_world_from_cam[lp.kf_b]
+        d = np.degrees(np.linalg.norm(so3_log(cur[:3, :3].T @ lp.a_from_b[:3, :3])))
+        if d <= max_rot_deg:
+            out.append(lp)
+    return out
+
+
+__all__ = ["Loop", "SparseDepth", "detect_loops", "optimise_pose_graph", "odometry_edges", "loop_edges_consistent",
+           "so3_exp"]

@@ -1,0 +1,304 @@
+"""The refine stage: ``20_track/`` in, a bundle-adjusted COLMAP model and a refined trajectory out.
+
+Steps (each logged and counted in ``stats.json``):
+
+1. load the track folder (:mod:`.trackdir`);
+2. several VO segments (or ``incremental: always``): merge them into one frame
+   (:mod:`.incremental`: loop matches across segments place a segment rigidly; pycolmap's
+   incremental mapper on a database of KLT + loop matches for what loops do not connect);
+3. build the reconstruction (:mod:`.colmap`) and bundle-adjust it: RGB-D with depth as virtual
+   stereo residuals (metric scale; ``rgbd_scale: priors`` uses pose priors at the VO positions);
+4. loop closure (:mod:`.loops`): verified revisits -> pose graph -> rebuild with the loop matches
+   as shared tracks -> bundle adjustment again;
+5. every frame with a VO pose is re-anchored to its neighbouring keyframes (relative VO motion from
+   the keyframe before and after, blended by time), so the TSDF uses every frame;
+6. write ``sparse/{cameras,images,points3D}.bin``, ``sparse.ply``, ``trajectory.tum``,
+   ``loops.txt``, ``stats.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import StageError
+from ..geometry import Trajectory, invert_pose
+from .colmap import (build_reconstruction, bundle_adjust, export_model, keyframe_poses, mean_reprojection_error,
+                     virtual_baseline_m)
+from .config import RefineConfig
+from .loops import SparseDepth, detect_loops, loop_edges_consistent, odometry_edges, optimise_pose_graph
+from .trackdir import TrackData, load_track_dir
+
+log = logging.getLogger(__name__)
+
+STAGE_VERSION = 1
+
+
+def _image_names(data: TrackData) -> list[str]:
+    return [f"{int(f):06d}.grey.png" for f in data.kf_frames]
+
+
+def _points_per_kf(rec, K: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    ids = list(rec.point3D_ids())
+    xyz = np.array([rec.point3D(p).xyz for p in ids]).reshape(-1, 3)
+    pos = {p: i for i, p in enumerate(ids)}
+    per = [[] for _ in range(K)]
+    for p in ids:
+        for el in rec.point3D(p).track.elements:
+            if el.image_id <= K:
+                per[el.image_id - 1].append(pos[p])
+    return xyz, [np.array(sorted(set(v)), np.int64) for v in per]
+
+
+class _Model:
+    """Builds and bundle-adjusts the reconstruction for given keyframe poses (+ loop tracks)."""
+
+    def __init__(self, cfg: RefineConfig, data: TrackData):
+        self.cfg = cfg
+        self.data = data
+        self.rgbd = data.mode == "rgbd"
+        self.baseline = (virtual_baseline_m(data.intrinsics, data.obs_depth_m, cfg)
+                         if self.rgbd and cfg.rgbd_scale in ("depth", "both") else None)
+        self.use_priors = self.rgbd and (cfg.rgbd_scale in ("priors", "both") or self.baseline is None)
+
+    def run(self, kf_poses: np.ndarray, loops=(), priors: np.ndarray | None = None):
+        d = self.data
+        obs_kf, obs_track, obs_uv, obs_depth = d.obs_kf, d.obs_track, d.obs_uv, d.obs_depth_m
+        if loops:
+            nxt = int(obs_track.max()) + 1 if len(obs_track) else 0
+            ek, et, eu, ed = [obs_kf], [obs_track], [obs_uv], [obs_depth]
+            for lp in loops:
+                n = len(lp.uv_a)
+                ids = np.arange(nxt, nxt + n)
+                nxt += n
+                # depth only where the recording measured it (RGB-D); model-interpolated depth seeds nothing
+                da = lp.depth_a if self.rgbd and lp.depth_is_measured else np.zeros(n)
+                ek += [np.full(n, lp.kf_a), np.full(n, lp.kf_b)]
+                et += [ids, ids]
+                eu += [lp.uv_a, lp.uv_b]
+                ed += [da, np.zeros(n)]
+            obs_kf, obs_track, obs_uv, obs_depth = (np.concatenate(ek), np.concatenate(et), np.concatenate(eu),
+                                                    np.concatenate(ed))
+        rec, _, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, obs_kf, obs_track, obs_uv, obs_depth,
+                                          self.cfg, image_names=_image_names(d), baseline_m=self.baseline)
+        pri = None
+        if self.use_priors:
+            src = kf_poses if priors is None else priors
+            pri = {k + 1: src[k, :3, 3] for k in range(d.num_keyframes)}
+        ba = bundle_adjust(rec, self.cfg, pri)
+        return rec, st, ba
+
+
+def _reanchor(data: TrackData, kf_refined: np.ndarray) -> Trajectory:
+    """Refined poses for every frame with a VO pose: VO motion from the keyframes before/after, blended by time."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    fidx, ts, vo = data.frame_pose_table()
+    kf_frames = data.kf_frames
+    kf_vo = data.kf_world_from_cam
+    seg_of_frame = dict(zip(data.frame_index.tolist(), data.frame_segment.tolist()))
+    kf_t = dict(zip(fidx.tolist(), ts.tolist()))
+    out_t, out_T = [], []
+    for f, t, T_vo in zip(fidx, ts, vo):
+        s = seg_of_frame.get(int(f))
+        same = np.nonzero(data.kf_segment == s)[0] if s is not None else np.arange(len(kf_frames))
+        if len(same) == 0:
+            continue
+        before = same[kf_frames[same] <= f]
+        after = same[kf_frames[same] >= f]
+        cands = []
+        if len(before):
+            kp = before[-1]
+            cands.append((kp, kf_refined[kp] @ invert_pose(kf_vo[kp]) @ T_vo))
+        if len(after):
+            kn = after[0]
+            cands.append((kn, kf_refined[kn] @ invert_pose(kf_vo[kn]) @ T_vo))
+        if len(cands) == 2 and cands[0][0] != cands[1][0]:
+            ta = kf_t.get(int(kf_frames[cands[0][0]]), None)
+            tb = kf_t.get(int(kf_frames[cands[1][0]]), None)
+            w = 0.5 if ta is None or tb is None or tb <= ta else float(np.clip((t - ta) / (tb - ta), 0, 1))
+            A, B = cands[0][1], cands[1][1]
+            sl = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))
+            T = np.eye(4)
+            T[:3, :3] = sl([w]).as_matrix()[0]
+            T[:3, 3] = (1 - w) * A[:3, 3] + w * B[:3, 3]
+        else:
+            T = cands[0][1]
+        out_t.append(t)
+        out_T.append(T)
+    return Trajectory(np.array(out_t), np.array(out_T).reshape(-1, 4, 4))
+
+
+def _write_model(rec, out_dir: Path, frames) -> None:
+    sparse = out_dir / "sparse"
+    tmp = out_dir / f".sparse.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    if frames is not None:
+        try:
+            rec.extract_colors_for_all_images(str(frames.root))
+        except Exception as e:  # colours are cosmetic
+            log.debug("no colours for the sparse cloud: %s", e)
+    rec.write(str(tmp))
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    os.replace(tmp, sparse)
+    ply_tmp = out_dir / f".sparse.ply.tmp-{os.getpid()}"
+    rec.export_PLY(str(ply_tmp))
+    os.replace(ply_tmp, out_dir / "sparse.ply")
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir: str | Path) -> dict:
+    """Refine the track stage's output; see the module docstring. Returns the numbers of ``stats.json``."""
+    t0 = time.perf_counter()
+    cfg.validate()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = load_track_dir(track_dir)
+    K = data.num_keyframes
+    stats: dict = {"mode": data.mode, "keyframes": K, "frames_with_pose": len(data.trajectory),
+                   "observations_in": int(len(data.obs_kf)), "tracks_in": int(len(np.unique(data.obs_track))),
+                   "segments_in": int(len(data.segments)), "loops_found": 0, "segments_merged": 0}
+    timings: dict = {}
+    kf_poses = data.kf_world_from_cam.copy()
+    model = _Model(cfg, data)
+    stats["rgbd_scale"] = ("depth" if model.baseline else "") + ("+priors" if model.use_priors else "")
+    stats["virtual_baseline_m"] = model.baseline
+    loops_all = []
+
+    # ---- 2. segments ---------------------------------------------------------------------------
+    n_seg = len(data.segments)
+    want_merge = cfg.enabled and (cfg.incremental == "always" or (cfg.incremental == "auto" and n_seg > 1))
+    load_grey = _grey_loader(frames)
+    depth_loader = _depth_loader(seq, data)
+    if want_merge:
+        from .incremental import merge_segments
+
+        t = time.perf_counter()
+        kf_poses, merge_info, seg_loops = merge_segments(cfg, data, kf_poses, load_grey, depth_loader,
+                                                         work_dir=out_dir / ".incremental")
+        shutil.rmtree(out_dir / ".incremental", ignore_errors=True)
+        stats.update(merge_info)
+        loops_all += seg_loops
+        timings["merge_s"] = round(time.perf_counter() - t, 3)
+
+    if not cfg.enabled:
+        rec, st, _ = _build_only(model, kf_poses)
+        ba = {"reproj_before_px": mean_reprojection_error(rec), "reproj_after_px": mean_reprojection_error(rec)}
+    else:
+        # ---- 3. bundle adjustment --------------------------------------------------------------
+        t = time.perf_counter()
+        rec, st, ba = model.run(kf_poses, loops_all)
+        kf_poses = keyframe_poses(rec, K, kf_poses)
+        timings["ba_s"] = round(time.perf_counter() - t, 3)
+        stats["reproj_vo_px"] = ba["reproj_before_px"]
+        # ---- 4. loop closure -------------------------------------------------------------------
+        if cfg.loop_closure and load_grey is not None:
+            t = time.perf_counter()
+            xyz, per_kf = _points_per_kf(rec, K)
+            depth_at = SparseDepth(data.intrinsics, kf_poses, xyz, per_kf, depth_loader=depth_loader)
+            found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, kf_poses, load_grey, depth_at, cfg)
+            measured = depth_loader is not None
+            for lp in found:
+                lp.depth_is_measured = measured
+            seen = {(lp.kf_a, lp.kf_b) for lp in loops_all}
+            found = [lp for lp in loop_edges_consistent(found, kf_poses) if (lp.kf_a, lp.kf_b) not in seen]
+            timings["loop_detect_s"] = round(time.perf_counter() - t, 3)
+            if found:
+                t = time.perf_counter()
+                edges = [(lp.kf_a, lp.kf_b, lp.a_from_b) for lp in found]
+                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges)
+                rec, st, ba2 = model.run(kf_pgo, loops_all + found)
+                kf_poses = keyframe_poses(rec, K, kf_pgo)
+                ba["loop_ba"] = ba2
+                ba["reproj_after_px"] = ba2["reproj_after_px"]
+                timings["loop_ba_s"] = round(time.perf_counter() - t, 3)
+            loops_all += found
+        stats["loops_found"] = len(loops_all)
+    model_out = export_model(rec, K)
+    stats.update({"points": int(model_out.num_points3D()), "observations": int(model_out.compute_num_observations()),
+                  "tracks_triangulated": int(st.points), "tracks_rejected": int(st.tracks_rejected),
+                  "tracks_short": int(st.tracks_short),
+                  "reproj_before_px": ba["reproj_before_px"], "reproj_after_px": ba["reproj_after_px"],
+                  "reproj_model_px": mean_reprojection_error(model_out), "ba": ba})
+    # ---- 5. every frame ------------------------------------------------------------------------
+    traj = _reanchor(data, kf_poses)
+    if len(traj) == 0:
+        raise StageError(f"{track_dir}: no frame could be re-anchored to a keyframe")
+    # ---- 6. files ------------------------------------------------------------------------------
+    _write_model(model_out, out_dir, frames)
+    traj.write_tum(out_dir / "trajectory.tum", header="refined by lowlight-mapper refine (pycolmap bundle adjustment)")
+    lines = ["# kf_a kf_b frame_a frame_b inliers similarity  (keyframe indices into tracks.npz)"]
+    for lp in loops_all:
+        lines.append(f"{lp.kf_a} {lp.kf_b} {int(data.kf_frames[lp.kf_a])} {int(data.kf_frames[lp.kf_b])} "
+                     f"{lp.inliers} {lp.similarity:.4f}")
+    _write_text(out_dir / "loops.txt", "\n".join(lines) + "\n")
+    stats["frames_out"] = len(traj)
+    timings["total_s"] = round(time.perf_counter() - t0, 3)
+    stats["time"] = timings
+    _write_text(out_dir / "stats.json", json.dumps(stats, indent=2, default=_json) + "\n")
+    log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, %.1f s", K, stats["points"],
+             stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"], timings["total_s"])
+    return {"keyframes": K, "frames": len(traj), "points": stats["points"], "loops_found": stats["loops_found"],
+            "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
+            "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
+            "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
+                      "loops.txt", "stats.json"]}
+
+
+def _json(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def _build_only(model: _Model, kf_poses):
+    d = model.data
+    rec, _, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, d.obs_kf, d.obs_track, d.obs_uv,
+                                      d.obs_depth_m, model.cfg, image_names=_image_names(d))
+    return rec, st, None
+
+
+def _grey_loader(frames):
+    if frames is None:
+        return None
+
+    def load(f: int):
+        if f not in frames:
+            return None
+        return frames.grey(f)
+
+    return load
+
+
+def _depth_loader(seq, data: TrackData):
+    if seq is None or not getattr(seq, "has_depth", False) or not getattr(seq, "random_access", False):
+        return None
+    intr = data.intrinsics
+
+    def load(k: int):
+        try:
+            fr = seq[int(data.kf_frames[k])]
+        except (IndexError, TypeError):
+            return None
+        d = fr.depth_m
+        if d is None or d.shape != (intr.height, intr.width):
+            return None
+        return d
+
+    return load

@@ -1,0 +1,310 @@
+"""Front ends: Shi-Tomasi + pyramidal Lucas-Kanade (KLT) with persistent track ids, and an ORB peer.
+
+Both front ends have the same interface: :meth:`track(grey_u8) -> Tracks` returns the live tracks
+of the new frame (persistent ids and pixel positions), :meth:`drop(ids)` removes tracks a back end
+found wrong, :meth:`reset` forgets everything, :meth:`set_tracks` replaces the live set (after a
+relocalisation).
+
+KLT (the paper's Section 3.2): corners are detected with Shi-Tomasi (``cv2.goodFeaturesToTrack``)
+under a mask that keeps ``min_distance`` pixels away from live tracks, then spread uniformly: a
+grid of ``grid_cols x grid_rows`` buckets gets at most its share of the ``max_corners`` target
+first, the strongest remaining candidates fill up the rest. Tracks are followed with pyramidal LK
+and kept only when the
+backward flow returns within ``fb_threshold_px`` of where they started.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import TrackConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Tracks:
+    """Live tracks of one frame.
+
+    ids (N,) int64 persistent track ids; uv (N, 2) float32 pixels; n_tracked: how many of them
+    came from the previous frame (the rest were detected in this frame); n_detected.
+    """
+
+    ids: np.ndarray
+    uv: np.ndarray
+    n_tracked: int
+    n_detected: int
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def _empty() -> tuple[np.ndarray, np.ndarray]:
+    return np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+
+
+def uniform_select(cand: np.ndarray, live_uv: np.ndarray, need: int, width: int, height: int,
+                   cols: int, rows: int, quota_total: int) -> np.ndarray:
+    """Pick ``need`` of the candidates (N, 2), ordered strongest first, spread over a grid.
+
+    Each of the ``cols x rows`` buckets may hold ``ceil(quota_total / buckets)`` points counting
+    the live ones; buckets below their share are served first, then the strongest leftovers.
+    Returns indices into ``cand``.
+    """
+    if need <= 0 or len(cand) == 0:
+        return np.zeros(0, np.int64)
+    nb = cols * rows
+    quota = int(np.ceil(quota_total / nb))
+
+    def cell(uv: np.ndarray) -> np.ndarray:
+        cx = np.clip((uv[:, 0] * cols / width).astype(np.int64), 0, cols - 1)
+        cy = np.clip((uv[:, 1] * rows / height).astype(np.int64), 0, rows - 1)
+        return cy * cols + cx
+
+    counts = np.bincount(cell(live_uv), minlength=nb) if len(live_uv) else np.zeros(nb, np.int64)
+    cc = cell(cand)
+    chosen = []
+    taken = np.zeros(len(cand), bool)
+    for i in range(len(cand)):
+        if len(chosen) >= need:
+            break
+        c = cc[i]
+        if counts[c] < quota:
+            counts[c] += 1
+            chosen.append(i)
+            taken[i] = True
+    if len(chosen) < need:
+        rest = np.flatnonzero(~taken)[: need - len(chosen)]
+        chosen.extend(rest.tolist())
+    return np.asarray(chosen, np.int64)
+
+
+class KLTFrontEnd:
+    """Shi-Tomasi corners tracked by pyramidal LK with a forward-backward check."""
+
+    name = "klt"
+
+    def __init__(self, cfg: TrackConfig):
+        self.cfg = cfg
+        self.quality = cfg.effective_quality
+        self.next_id = 0
+        self.ids, self.uv = _empty()
+        self.prev_pyr = None
+        self.prev_grey = None
+        self.lk_criteria = None
+
+    def reset(self) -> None:
+        self.ids, self.uv = _empty()
+        self.prev_pyr = None
+        self.prev_grey = None
+
+    def drop(self, ids: np.ndarray) -> None:
+        if len(ids) == 0 or len(self.ids) == 0:
+            return
+        keep = ~np.isin(self.ids, ids)
+        self.ids, self.uv = self.ids[keep], self.uv[keep]
+
+    def set_tracks(self, ids: np.ndarray, uv: np.ndarray) -> None:
+        """Replace the live tracks (relocalisation); the image of the last :meth:`track` stays the reference."""
+        self.ids = np.asarray(ids, np.int64).copy()
+        self.uv = np.asarray(uv, np.float32).reshape(-1, 2).copy()
+
+    def new_ids(self, n: int) -> np.ndarray:
+        out = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        return out
+
+    # ---- building blocks ---------------------------------------------------------------------
+    def _pyramid(self, grey: np.ndarray):
+        # OpenCV's Python binding (5.x) does not take prebuilt pyramids in calcOpticalFlowPyrLK,
+        # so the image itself is the "pyramid" handed around.
+        return grey
+
+    def flow(self, pyr_a, pyr_b, uv_a: np.ndarray, levels: int | None = None,
+             uv_guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Track ``uv_a`` from image A to B with the FB check; returns (uv_b, ok mask)."""
+        import cv2
+
+        cfg = self.cfg
+        if len(uv_a) == 0:
+            return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.lk_iterations, 0.03)
+        win = (cfg.lk_window, cfg.lk_window)
+        lv = cfg.lk_levels if levels is None else levels
+        p0 = np.ascontiguousarray(uv_a, np.float32).reshape(-1, 1, 2)
+        flags = 0
+        guess = None
+        if uv_guess is not None:
+            guess = np.ascontiguousarray(uv_guess, np.float32).reshape(-1, 1, 2).copy()
+            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(pyr_a, pyr_b, p0, guess, winSize=win, maxLevel=lv,
+                                              criteria=crit, flags=flags)
+        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(pyr_b, pyr_a, p1, p0.copy(), winSize=win, maxLevel=lv,
+                                               criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1 = p1.reshape(-1, 2)
+        fb = np.linalg.norm(p0r.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+        ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < cfg.fb_threshold_px)
+        ok &= np.isfinite(p1).all(axis=1)
+        return p1, ok
+
+    def _inside(self, uv: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        b = self.cfg.border_px
+        h, w = shape
+        return (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] < w - 1 - b) & (uv[:, 1] < h - 1 - b)
+
+    def detect(self, grey: np.ndarray, live_uv: np.ndarray, need: int) -> np.ndarray:
+        """New corners (M, 2) float32, at most ``need``, away from ``live_uv``, spread uniformly."""
+        import cv2
+
+        cfg = self.cfg
+        if need <= 0:
+            return np.zeros((0, 2), np.float32)
+        h, w = grey.shape
+        mask = np.zeros((h, w), np.uint8)
+        b = cfg.border_px
+        mask[b:h - b, b:w - b] = 255
+        for x, y in live_uv:
+            cv2.circle(mask, (int(x), int(y)), cfg.min_distance, 0, -1)
+        cand = cv2.goodFeaturesToTrack(grey, maxCorners=max(3 * need, 2 * cfg.grid_cols * cfg.grid_rows),
+                                       qualityLevel=self.quality, minDistance=cfg.min_distance, mask=mask,
+                                       blockSize=3, useHarrisDetector=False)
+        if cand is None:
+            return np.zeros((0, 2), np.float32)
+        cand = cand.reshape(-1, 2)
+        sel = uniform_select(cand, live_uv, need, w, h, cfg.grid_cols, cfg.grid_rows, cfg.max_corners)
+        return cand[sel].astype(np.float32)
+
+    # ---- per frame ---------------------------------------------------------------------------
+    def track(self, grey: np.ndarray) -> Tracks:
+        grey = np.ascontiguousarray(grey)
+        pyr = self._pyramid(grey)
+        n_tracked = 0
+        if self.prev_pyr is not None and len(self.ids):
+            uv, ok = self.flow(self.prev_pyr, pyr, self.uv)
+            ok &= self._inside(uv, grey.shape)
+            self.ids, self.uv = self.ids[ok], uv[ok].astype(np.float32)
+            n_tracked = len(self.ids)
+        else:
+            self.ids, self.uv = _empty()
+        need = self.cfg.max_corners - len(self.ids)
+        new = self.detect(grey, self.uv, need)
+        if len(new):
+            self.ids = np.concatenate([self.ids, self.new_ids(len(new))])
+            self.uv = np.concatenate([self.uv, new]).astype(np.float32)
+        self.prev_pyr = pyr
+        self.prev_grey = grey
+        return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, len(new))
+
+    def flow_from(self, grey_a: np.ndarray, uv_a: np.ndarray, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Track points of an older image (a keyframe) into the last tracked image: relocalisation."""
+        if self.prev_grey is None:
+            return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+        lv = self.cfg.lk_levels + 1 if levels is None else levels
+        uv, ok = self.flow(np.ascontiguousarray(grey_a), self.prev_grey, uv_a, levels=lv)
+        ok &= self._inside(uv, self.prev_grey.shape)
+        return uv, ok
+
+
+class ORBFrontEnd(KLTFrontEnd):
+    """ORB-SLAM2-like front end: ORB keypoints, descriptor matching to the previous frame.
+
+    Matched keypoints keep their track id; unmatched ones start new tracks. Keypoints are spread
+    over the same grid as the KLT corners (strongest per bucket first).
+    """
+
+    name = "orb"
+
+    def __init__(self, cfg: TrackConfig):
+        super().__init__(cfg)
+        import cv2
+
+        self.orb = cv2.ORB_create(nfeatures=4 * cfg.max_corners, scaleFactor=1.2, nlevels=8, edgeThreshold=19,
+                                  fastThreshold=7)
+        self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self.desc = None
+
+    def reset(self) -> None:
+        super().reset()
+        self.desc = None
+
+    def drop(self, ids: np.ndarray) -> None:
+        if len(ids) == 0 or len(self.ids) == 0:
+            return
+        keep = ~np.isin(self.ids, ids)
+        self.ids, self.uv = self.ids[keep], self.uv[keep]
+        if self.desc is not None:
+            self.desc = self.desc[keep]
+
+    def set_tracks(self, ids: np.ndarray, uv: np.ndarray) -> None:
+        # descriptors at relocalised positions are not known: keep the ids, describe on next frame
+        super().set_tracks(ids, uv)
+        self.desc = None
+
+    def track(self, grey: np.ndarray) -> Tracks:
+        import cv2
+
+        cfg = self.cfg
+        h, w = grey.shape
+        kps = self.orb.detect(grey, None)
+        if kps:
+            resp = np.array([k.response for k in kps])
+            order = np.argsort(-resp)
+            kps = [kps[i] for i in order]
+            uvk = np.array([k.pt for k in kps], np.float32)
+            sel = uniform_select(uvk, np.zeros((0, 2)), min(2 * cfg.max_corners, len(kps)), w, h,
+                                 cfg.grid_cols, cfg.grid_rows, 2 * cfg.max_corners)
+            kps = [kps[i] for i in sel]
+            kps, desc = self.orb.compute(grey, kps)
+        if not kps or desc is None:
+            self.ids, self.uv, self.desc = *_empty(), None
+            self.prev_grey = grey
+            return Tracks(self.ids.copy(), self.uv.copy(), 0, 0)
+        uv = np.array([k.pt for k in kps], np.float32)
+        ids = np.full(len(kps), -1, np.int64)
+        n_tracked = 0
+        if self.desc is not None and len(self.desc) and len(desc) >= 2:
+            matches = self.matcher.knnMatch(desc, self.desc, k=2)
+            used = set()
+            for m in matches:
+                if len(m) < 2:
+                    continue
+                a, b2 = m
+                if a.distance < 0.8 * b2.distance and a.distance < 64 and a.trainIdx not in used:
+                    if np.linalg.norm(uv[a.queryIdx] - self.uv[a.trainIdx]) < 0.25 * w:
+                        ids[a.queryIdx] = self.ids[a.trainIdx]
+                        used.add(a.trainIdx)
+            n_tracked = int((ids >= 0).sum())
+        elif len(self.ids) and self.desc is None and self.prev_grey is not None:
+            # after set_tracks: adopt ids of keypoints near the relocalised positions
+            d = np.linalg.norm(uv[:, None, :] - self.uv[None, :, :], axis=2)
+            j = np.argmin(d, axis=1)
+            close = d[np.arange(len(uv)), j] < 3.0
+            _, first = np.unique(j[close], return_index=True)
+            idx = np.flatnonzero(close)[first]
+            ids[idx] = self.ids[j[idx]]
+            n_tracked = len(idx)
+        # keep matched first, then new ones up to max_corners (strongest)
+        matched = np.flatnonzero(ids >= 0)
+        fresh = np.flatnonzero(ids < 0)[: max(0, cfg.max_corners - len(matched))]
+        ids[fresh] = self.new_ids(len(fresh))
+        keep = np.concatenate([matched, fresh])
+        self.ids, self.uv, self.desc = ids[keep], uv[keep], desc[keep]
+        self.prev_grey = grey
+        self.prev_pyr = None
+        return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, len(fresh))
+
+    def flow_from(self, grey_a: np.ndarray, uv_a: np.ndarray, levels: int | None = None):
+        if self.prev_grey is None:
+            return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+        self.prev_pyr = self._pyramid(self.prev_grey)
+        return super().flow_from(grey_a, uv_a, levels)
+
+
+def make_frontend(cfg: TrackConfig) -> KLTFrontEnd:
+    """The front end the config names (``klt``, ``klt-lowq`` or ``orb``)."""
+    if cfg.frontend == "orb":
+        return ORBFrontEnd(cfg)
+    return KLTFrontEnd(cfg)

@@ -1,0 +1,262 @@
+"""RGB-D back end: KLT tracks with depth, PnP against the keyframe's local map, ICP when colour fails.
+
+Per frame:
+1. the front end tracks/replenishes corners (persistent ids);
+2. tracks that carry a 3-D map point (back-projected with depth at the keyframe where the track
+   was first seen with valid depth, kept while the track lives and for ``local_map_keyframes``
+   keyframes) give 2-D/3-D pairs; PnP RANSAC (seeded) and the constant-velocity prediction compete
+   for the inliers, Levenberg-Marquardt refines on them; outlier tracks are dropped;
+3. colour weak (fewer than ``min_inliers`` inliers or a small inlier share): point-to-plane ICP of
+   the frame's depth against the keyframe's (Open3D tensor ICP on voxel-downsampled clouds),
+   initialised with the PnP pose or the prediction, carries the pose: depth does not darken;
+4. nothing works: the frame is ``lost``; the next frames try to relocalise (LK from the recent
+   keyframes' images + PnP, then ICP against the last keyframe); lost longer than
+   ``lost_frames_new_segment`` frames: a new segment starts at the last known pose.
+Keyframes when the median parallax since the last keyframe passes ``keyframe_parallax_px``, the
+share of its tracks still alive drops below ``keyframe_min_tracked`` or fewer than
+``keyframe_min_map_points`` live tracks carry a 3-D point.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..geometry import Intrinsics, invert_pose
+from .config import TrackConfig
+from .vo import FrameResult, Keyframe, TrackerBase, motion_too_large, seed_rng, solve_pnp
+
+log = logging.getLogger(__name__)
+
+
+def sample_depth(depth_m: np.ndarray, uv: np.ndarray, dmin: float, dmax: float) -> np.ndarray:
+    """Depth at pixels (N, 2): the 2x2 bilinear neighbours must all be valid and agree within 3 %.
+
+    Returns (N,) metres, 0 where invalid (holes, edges of objects, out of range).
+    """
+    h, w = depth_m.shape
+    if len(uv) == 0:
+        return np.zeros(0)
+    x = np.clip(uv[:, 0], 0, w - 2)
+    y = np.clip(uv[:, 1], 0, h - 2)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    d00 = depth_m[y0, x0].astype(np.float64)
+    d01 = depth_m[y0, x0 + 1].astype(np.float64)
+    d10 = depth_m[y0 + 1, x0].astype(np.float64)
+    d11 = depth_m[y0 + 1, x0 + 1].astype(np.float64)
+    stack = np.stack([d00, d01, d10, d11], axis=1)
+    valid = np.all((stack > dmin) & (stack < dmax), axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = (stack.max(1) - stack.min(1)) / np.maximum(stack.min(1), 1e-6)
+    valid &= spread < 0.03
+    d = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    return np.where(valid, d, 0.0)
+
+
+class RGBDTracker(TrackerBase):
+    """Metric RGB-D visual odometry (see the module docstring)."""
+
+    mode = "rgbd"
+
+    def __init__(self, cfg: TrackConfig, intrinsics: Intrinsics):
+        super().__init__(cfg, intrinsics)
+        self.map_xyz: dict[int, np.ndarray] = {}  # track id -> world point
+        self.map_kf: dict[int, int] = {}  # track id -> keyframe number that created it
+        self._o3d = None
+
+    # ---- depth geometry ----------------------------------------------------------------------
+    def _cloud(self, depth_m: np.ndarray, normals: bool):
+        import open3d as o3d
+
+        cfg = self.cfg
+        step = 4 if depth_m.shape[1] >= 480 else 2
+        d = depth_m[::step, ::step]
+        v, u = np.nonzero((d > cfg.depth_min_m) & (d < min(cfg.depth_max_m, 4.0)))
+        z = d[v, u].astype(np.float64)
+        uv = np.stack([u * step, v * step], axis=1).astype(np.float64)
+        pts = self.intr.backproject(uv, z)
+        if len(pts) < 100:
+            return None
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts.astype(np.float32)))
+        pc = pc.voxel_down_sample(cfg.icp_voxel_m)
+        if len(pc.point.positions) < 50:
+            return None
+        if normals:
+            pc.estimate_normals(max_nn=16, radius=3.0 * cfg.icp_voxel_m)
+        return pc
+
+    def icp(self, depth_m: np.ndarray, kf: Keyframe, init_world_from_cam: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Point-to-plane ICP of ``depth_m`` against keyframe ``kf``; (world_from_cam or None, fitness)."""
+        import open3d as o3d
+
+        cfg = self.cfg
+        if kf.depth_image is None:
+            return None, 0.0
+        if kf.cloud is None:
+            kf.cloud = self._cloud(kf.depth_image, normals=True) or False
+        if kf.cloud is False:
+            return None, 0.0
+        src = self._cloud(depth_m, normals=False)
+        if src is None:
+            return None, 0.0
+        init = invert_pose(kf.world_from_cam) @ init_world_from_cam  # kf_from_cur
+        reg = o3d.t.pipelines.registration
+        try:
+            res = reg.icp(src, kf.cloud, cfg.icp_max_dist_m, o3d.core.Tensor(init),
+                          reg.TransformationEstimationPointToPlane(),
+                          reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5,
+                                                     max_iteration=cfg.icp_iterations))
+        except RuntimeError as e:  # degenerate clouds
+            log.debug("ICP failed: %s", e)
+            return None, 0.0
+        fit = float(res.fitness)
+        if fit < cfg.icp_min_fitness:
+            return None, fit
+        T = res.transformation.numpy().astype(np.float64)
+        return kf.world_from_cam @ T, fit
+
+    # ---- map ---------------------------------------------------------------------------------
+    def _correspondences(self, ids: np.ndarray, uv: np.ndarray):
+        sel = [i for i, t in enumerate(ids.tolist()) if t in self.map_xyz]
+        if not sel:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 2))
+        sel = np.asarray(sel, np.int64)
+        obj = np.stack([self.map_xyz[int(t)] for t in ids[sel]])
+        return sel, obj, uv[sel].astype(np.float64)
+
+    def _make_keyframe(self, index: int, timestamp: float, pose: np.ndarray, ids: np.ndarray, uv: np.ndarray,
+                       grey: np.ndarray, depth_m: np.ndarray | None) -> Keyframe:
+        cfg = self.cfg
+        d = sample_depth(depth_m, uv, cfg.depth_min_m, cfg.depth_max_m) if depth_m is not None else np.zeros(len(ids))
+        kf = Keyframe(index, timestamp, self.segment, pose.copy(), ids.copy(), uv.astype(np.float64).copy(), d,
+                      grey=grey, depth_image=depth_m)
+        kf_no = len(self.keyframes)
+        good = d > 0
+        if good.any():
+            pw = self.intr.backproject(uv[good], d[good]) @ pose[:3, :3].T + pose[:3, 3]
+            for t, p in zip(ids[good].tolist(), pw):
+                if t not in self.map_xyz:
+                    self.map_xyz[t] = p
+                    self.map_kf[t] = kf_no
+        kf.extra["xyz"] = {t: self.map_xyz[t] for t in ids.tolist() if t in self.map_xyz}
+        self.keyframes.append(kf)
+        # forget map points of dead tracks outside the local window
+        live = set(ids.tolist())
+        oldest = kf_no - cfg.local_map_keyframes
+        for t in [t for t, k in self.map_kf.items() if k < oldest and t not in live]:
+            del self.map_xyz[t]
+            del self.map_kf[t]
+        self.release_images(max(cfg.reloc_keyframes, 2))
+        return kf
+
+    # ---- relocalisation ----------------------------------------------------------------------
+    def relocalise(self, depth_m: np.ndarray | None) -> tuple[np.ndarray | None, int, str]:
+        cfg = self.cfg
+        best = (None, 0, "", None, None)
+        for kf in self.recent_keyframes(cfg.reloc_keyframes):
+            if kf.grey is None:
+                continue
+            xyz = kf.extra.get("xyz", {})
+            sel = np.array([i for i, t in enumerate(kf.ids.tolist()) if t in xyz], np.int64)
+            if len(sel) < cfg.min_inliers:
+                continue
+            uv, ok = self.fe.flow_from(kf.grey, kf.uv[sel].astype(np.float32))
+            if ok.sum() < cfg.min_inliers:
+                continue
+            ids = kf.ids[sel][ok]
+            obj = np.stack([xyz[int(t)] for t in ids])
+            pose, inl = solve_pnp(self.K, obj, uv[ok].astype(np.float64), cfg, None)
+            if pose is not None and inl.sum() >= max(cfg.min_inliers, 0.3 * len(inl)) and inl.sum() > best[1]:
+                best = (pose, int(inl.sum()), "reloc-pnp", ids[inl], uv[ok][inl])
+        if best[0] is not None:
+            ids, uv = best[3], best[4]
+            cur = self.fe.ids, self.fe.uv
+            keep = ~np.isin(cur[0], ids)
+            self.fe.set_tracks(np.concatenate([ids, cur[0][keep]])[: cfg.max_corners],
+                               np.concatenate([uv, cur[1][keep]])[: cfg.max_corners])
+            return best[0], best[1], best[2]
+        if depth_m is not None and cfg.icp_fallback and self.keyframes and self.last_pose is not None:
+            kf = self.recent_keyframes(1)
+            if kf:
+                pose, fit = self.icp(depth_m, kf[0], self.last_pose)
+                if pose is not None and fit >= max(cfg.icp_min_fitness, 0.5):
+                    return pose, 0, "reloc-icp"
+        return None, 0, ""
+
+    # ---- per frame ---------------------------------------------------------------------------
+    def process(self, index: int, timestamp: float, grey: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        seed_rng(cfg.seed * 1000003 + index)
+        tr = self.fe.track(grey)
+        ids, uv = tr.ids, tr.uv
+
+        def done(status, pose, keyframe=False, inliers=0, parallax=0.0, source=""):
+            r = FrameResult(index, timestamp, status, self.segment, keyframe, len(self.fe.ids), tr.n_tracked, inliers,
+                            parallax, (time.perf_counter() - t0) * 1000.0, pose, source)
+            self.results.append(r)
+            return r
+
+        # start of a segment (first frame, or after a long loss)
+        if self.segment < 0 or self.lost_count > cfg.lost_frames_new_segment:
+            start = np.eye(4) if self.last_pose is None else self.last_pose
+            d = sample_depth(depth_m, uv, cfg.depth_min_m, cfg.depth_max_m) if depth_m is not None else np.zeros(len(ids))
+            if (d > 0).sum() < cfg.min_inliers and self.segment >= 0:
+                self.mark_lost()
+                return done("lost", None)
+            self.segment += 1
+            self.lost_count = 0
+            self.velocity = np.eye(4)
+            self.last_pose = start
+            if self.segment > 0:
+                log.info("frame %d: new segment %d", index, self.segment)
+            self._make_keyframe(index, timestamp, start, ids, uv, grey, depth_m)
+            return done("new_segment", start.copy(), keyframe=True, inliers=int((d > 0).sum()), source="init")
+
+        pred = self.predicted_pose()
+        sel, obj, img = self._correspondences(ids, uv)
+        pose, inl = solve_pnp(self.K, obj, img, cfg, pred) if len(sel) >= 6 else (None, np.zeros(len(sel), bool))
+        n_in = int(inl.sum())
+        weak = pose is None or n_in < cfg.min_inliers or n_in < cfg.min_inlier_ratio * max(len(sel), 1)
+        if pose is not None and self.last_pose is not None and motion_too_large(self.last_pose, pose, cfg.max_motion_m):
+            pose, weak, n_in = None, True, 0
+        if pose is not None and not weak:
+            self.fe.drop(ids[sel[~inl]])
+        source = "pnp" if pose is not None else ""
+        if weak and cfg.icp_fallback and depth_m is not None and self.lost_count == 0:
+            kf = self.recent_keyframes(1)
+            init = pose if pose is not None else pred
+            if kf and init is not None:
+                p_icp, fit = self.icp(depth_m, kf[0], init)
+                if p_icp is not None and not motion_too_large(self.last_pose, p_icp, cfg.max_motion_m):
+                    pose, source, weak = p_icp, "icp", False
+        status = "tracked"
+        if weak or pose is None:
+            pose, n_in, source = self.relocalise(depth_m)
+            if pose is None:
+                self.mark_lost()
+                return done("lost", None, inliers=n_in)
+            status = "relocalised"
+            self.velocity = np.eye(4)
+            self.lost_count = 0
+            ids, uv = self.fe.ids, self.fe.uv
+        if status == "tracked":
+            self.accept_pose(pose)
+        else:
+            self.last_pose = pose
+        self.lost_count = 0
+        ids, uv = self.fe.ids, self.fe.uv
+        par, share = self.parallax(ids, uv)
+        n_map = sum(1 for t in ids.tolist() if t in self.map_xyz)
+        # few tracks with 3-D points: a keyframe helps only when enough new corners can get one
+        starving = n_map < cfg.keyframe_min_map_points and len(ids) - n_map >= max(10, cfg.keyframe_min_map_points // 3)
+        is_kf = (status == "relocalised" or par > cfg.keyframe_parallax_px or share < cfg.keyframe_min_tracked
+                 or starving)
+        if is_kf:
+            self._make_keyframe(index, timestamp, pose, ids, uv, grey, depth_m)
+        return done(status, pose.copy(), keyframe=is_kf, inliers=n_in, parallax=par if np.isfinite(par) else -1.0,
+                    source=source)
