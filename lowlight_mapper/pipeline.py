@@ -7,7 +7,7 @@ Stages run in this order, each in its own folder of the run directory (``RUN/``)
     20_track     trajectory.tum, frames.csv, keyframes.txt, tracks.npz, intrinsics.json
     30_refine    sparse/, trajectory.tum, sparse.ply, loops.txt, stats.json
     40_fuse      mesh.ply, pointcloud.ply, stats.json            (recordings with depth)
-    50_export    mesh.{ply,obj,glb}, plan.png, sparse/, trajectory.tum
+    50_export    mesh.{ply,obj,glb}, plan.png, sparse/, trajectory.tum   (when there is a mesh)
     60_evaluate  metrics.json                                    (recordings with ground truth)
 
 Each stage goes through :meth:`lowlight_mapper.run.RunDir.run_stage`: its cache key is the hash of
@@ -57,6 +57,7 @@ class StageContext:
         self.recording = Path(recording)
         self.recipe = recipe
         self.run = run
+        self.done: list[str] = []  # stages complete (run or cached) in this invocation, in order
         self._seq = None
 
     @property
@@ -186,18 +187,13 @@ def _fuse(ctx: StageContext, out: Path) -> dict | None:
 
 
 def _export(ctx: StageContext, out: Path) -> dict | None:
-    fuse_dir = ctx.dir("40_fuse") if (ctx.dir("40_fuse") / ".stage.json").is_file() and \
-        _applies_fuse(ctx) is None else None
     fn = _stage_fn("lowlight_mapper.export.stage", "export_stage")
-    return fn(ctx.recipe.export, fuse_dir, ctx.dir("30_refine"), out)
+    return fn(ctx.recipe.export, ctx.dir("40_fuse"), ctx.dir("30_refine"), out)
 
 
 def _evaluate(ctx: StageContext, out: Path) -> dict | None:
     fn = _stage_fn("lowlight_mapper.evaluate.stage", "evaluate_stage")
-    dirs = {s: ctx.dir(s) for s in ("00_read", "10_enhance", "20_track", "30_refine", "40_fuse", "50_export")
-            if (ctx.dir(s) / ".stage.json").is_file()}
-    if _applies_fuse(ctx) is not None:
-        dirs.pop("40_fuse", None)
+    dirs = {s: ctx.dir(s) for s in ctx.done}  # never a stale folder of a stage that did not apply
     return fn(ctx.recipe.evaluate, ctx.seq, dirs, out)
 
 
@@ -224,8 +220,8 @@ STAGES: list[Stage] = [
           module="lowlight_mapper.refine.stage"),
     Stage("40_fuse", ("fuse",), ("00_read", "10_enhance", "30_refine"), _fuse, module="lowlight_mapper.fuse.stage",
           applies=_applies_fuse),
-    Stage("50_export", ("export",), ("30_refine",), _export, module="lowlight_mapper.export.stage",
-          optional_needs=("40_fuse",)),
+    Stage("50_export", ("export",), ("30_refine", "40_fuse"), _export, module="lowlight_mapper.export.stage",
+          applies=lambda ctx: _applies_fuse(ctx) and f"no mesh to export ({_applies_fuse(ctx)})"),
     Stage("60_evaluate", ("evaluate",), ("00_read", "20_track", "30_refine"), _evaluate,
           module="lowlight_mapper.evaluate.stage", applies=_applies_evaluate, optional_needs=("40_fuse", "50_export")),
 ]
@@ -335,22 +331,30 @@ def _first(*paths: Path) -> Path | None:
     return None
 
 
-def publish_outputs(root: Path) -> dict[str, str | None]:
-    """Top-level ``trajectory.tum``, ``mesh.ply``, ``mesh.glb``, ``sparse/`` from the stage folders."""
+def publish_outputs(root: Path, done: Iterable[str] | None = None) -> dict[str, str | None]:
+    """Top-level ``trajectory.tum``, ``mesh.ply``, ``mesh.glb``, ``sparse/`` from the stage folders.
+
+    ``done``: the stages complete in this run (default: every complete folder); a folder left from an
+    earlier run with another recipe (e.g. a mesh when this recipe fuses none) never feeds the top level.
+    """
     ex, rf, fu = root / "50_export", root / "30_refine", root / "40_fuse"
-    done = {}
+    done_set = None if done is None else set(done)
+
+    def ok(*cands: Path) -> list[Path]:
+        """Candidates in complete stage folders of this run."""
+        return [c for c in cands if (c.parent / ".stage.json").is_file()
+                and (done_set is None or c.parent.name in done_set)]
+
+    published = {}
     pick = {
-        "trajectory.tum": _first(ex / "trajectory.tum", rf / "trajectory.tum", root / "20_track" / "trajectory.tum"),
-        "mesh.ply": _first(ex / "mesh.ply", fu / "mesh.ply"),
-        "mesh.glb": _first(ex / "mesh.glb"),
-        "sparse": _first(ex / "sparse", rf / "sparse"),
+        "trajectory.tum": _first(*ok(ex / "trajectory.tum", rf / "trajectory.tum", root / "20_track" / "trajectory.tum")),
+        "mesh.ply": _first(*ok(ex / "mesh.ply", fu / "mesh.ply")),
+        "mesh.glb": _first(*ok(ex / "mesh.glb")),
+        "sparse": _first(*ok(ex / "sparse", rf / "sparse")),
     }
     for name, src in pick.items():
-        # a stage folder that is not complete (no .stage.json) never feeds the top level
-        if src is not None and not (src.parent / ".stage.json").is_file():
-            src = None
-        done[name] = str(src.relative_to(root)) if publish(src, root / name) else None
-    return done
+        published[name] = str(src.relative_to(root)) if publish(src, root / name) else None
+    return published
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,12 +452,14 @@ def run_pipeline(
                     run.mark_stage(st.name, "not applicable", reason=why)
                     continue
                 if only_name and st.name != only_name:
+                    if names.index(st.name) > names.index(only_name):
+                        continue  # later stages may now be stale: they neither run nor feed the top level
                     key = run.completed_key(st.name)
-                    if key is None and names.index(st.name) < names.index(only_name):
+                    if key is None:
                         raise StageError(f"--only {only_name}: stage {st.name} has not run in {root} yet "
                                          f"(run without --only first)")
-                    if key is not None:
-                        results[st.name] = _cached_result(run, st.name)
+                    results[st.name] = _cached_result(run, st.name)
+                    ctx.done.append(st.name)
                     continue
                 inputs = dict(digests) if not st.needs else {}
                 for need in st.needs + st.optional_needs:
@@ -466,9 +472,10 @@ def run_pipeline(
                 res = run.run_stage(st.name, st.code_version(), _section_config(rec, st.sections), inputs,
                                     lambda tmp, st=st: st.run(ctx, tmp), force=st.name in forced)
                 results[st.name] = res
+                ctx.done.append(st.name)
         finally:
             ctx.close()
-        published = publish_outputs(root)
+        published = publish_outputs(root, ctx.done)
         summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start)
         if report:
             atomic_write_json(root / "report.json", summary)

@@ -149,3 +149,31 @@ def test_explicit_groundtruth_overrides(tmp_path):
     out = write_sequence(frames, tmp_path / "s.bag", "bag", K, groundtruth=gt)
     seq = open_sequence(out)
     np.testing.assert_allclose(seq.groundtruth.positions_xyz[:, 0], [0, 1, 2, 3], atol=1e-9)
+
+
+def test_unregistered_depth_is_aligned_by_rs_align(tmp_path):
+    """A bag like a real camera's (depth in its own camera): playback aligns it to colour."""
+    from lowlight_mapper.config import load_recipe
+    from lowlight_mapper.io.bag import BagWriter
+
+    Kc = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
+    Kd = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    p = tmp_path / "raw.bag"
+    with BagWriter(p, Kc, 30.0, 0.001, depth_intrinsics=Kd, color_from_depth=make_pose(t=[-0.025, 0, 0])) as w:
+        for i in range(3):
+            w.add(Frame(i, 1.0 + i / 30, Kc, color_u8=np.full((48, 64, 3), 90 + i, np.uint8),
+                        depth_m=np.full((48, 64), 2.0, np.float32)))
+    seq = open_sequence(p)
+    assert seq.align and not seq.random_access and seq.extra["depth_aligned_by_rs_align"]
+    got = list(seq)
+    assert len(got) == 3 and [int(f.color_u8[0, 0, 0]) for f in got] == [90, 91, 92]
+    d = got[1].depth_m
+    assert d.shape == (48, 64)
+    assert np.allclose(d[d > 0], 2.0, atol=2e-3)
+    # a wall at 2 m seen by the narrower depth camera covers colour columns ~6..57 (tan = 32/50 -> 25.6 px)
+    cols = np.nonzero(d[24] > 0)[0]
+    assert abs(cols[0] - 6) <= 1 and abs(cols[-1] - 57) <= 1
+    assert 0.55 < (d > 0).mean() < 0.75
+    raw = open_sequence(p, load_recipe(None, ["reader.align_depth=false"]))
+    assert not raw.align and raw.unaligned_depth and raw.random_access
+    assert np.allclose(raw[0].depth_m, 2.0)

@@ -239,6 +239,8 @@ def test_from_only_force(tmp_path, recording, calls):
     # --only with a changed parameter runs just that stage
     run_pipeline(recording, None, run, only="fuse", overrides=["fuse.voxel_size=0.04"], stages=st, report=False)
     assert _take(calls) == ["40_fuse"]
+    # the stale export no longer feeds the top level: the mesh is fuse's new one, the glb is gone
+    assert "voxel=0.04" in (run / "mesh.ply").read_text() and not (run / "mesh.glb").exists()
     with pytest.raises(ConfigError, match="unknown stage"):
         run_pipeline(recording, None, run, only="nosuch", stages=st, report=False)
     assert resolve_stage("track") == "20_track" and resolve_stage("60") == "60_evaluate"

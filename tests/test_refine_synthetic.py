@@ -95,8 +95,9 @@ def test_model_opens_in_pycolmap(rgbd_loop):
     assert rec.num_points3D() == stats["points"] > 500
     cam = rec.camera(1)
     assert cam.model_name == "PINHOLE" and cam.width == syn.data.intrinsics.width
-    np.testing.assert_allclose(cam.params, [syn.data.intrinsics.fx, syn.data.intrinsics.fy, syn.data.intrinsics.cx,
-                                            syn.data.intrinsics.cy])
+    k = syn.data.intrinsics
+    np.testing.assert_allclose(cam.params[2:], [k.cx, k.cy])  # principal point never refined
+    np.testing.assert_allclose(cam.params[:2], [k.fx, k.fy], rtol=0.005)  # focal refined, stays at the truth
     names = {rec.image(i).name for i in rec.reg_image_ids()}
     assert names == {f"{f:06d}.grey.png" for f in syn.data.kf_frames}
     # keyframe poses in the model are the refined trajectory's at keyframes (world_from_cam <-> cam_from_world)
@@ -135,9 +136,9 @@ def test_mono_refinement_lowers_ate(tmp_path):
     syn, out, res = _run(tmp_path, "mono", n_frames=180, mode="mono", seed=4)
     vo_ate, _ = _ate(syn.data.trajectory, syn.groundtruth)
     ref_ate, _ = _ate(Trajectory.read_tum(out / "trajectory.tum"), syn.groundtruth)
-    assert ref_ate < 0.5 * vo_ate
-    assert ref_ate < 0.03
-    assert res["loops_found"] >= 1
+    assert ref_ate < 0.6 * vo_ate
+    assert ref_ate < 0.025
+    assert res["loops_found"] >= 3
 
 
 def test_segments_are_merged(tmp_path):

@@ -89,7 +89,7 @@ def test_report_is_self_contained_with_every_section(tmp_path):
     out = write_report(tmp_path, summary)
     text = out.read_text()
     assert text.startswith("<!DOCTYPE html>")
-    for sid in ("numbers", "trajectory", "brightness", "tracking", "darkest", "plan", "timings"):
+    for sid in ("numbers", "trajectory", "brightness", "tracking", "darkest", "plan", "timings", "all-numbers"):
         assert f'id="{sid}"' in text
     # offline: no external resources of any kind
     assert not re.search(r"""(src|href)\s*=\s*["'](https?:)?//""", text)

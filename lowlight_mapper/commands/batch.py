@@ -13,6 +13,9 @@ def register(sub) -> None:
         "recording is reported and the others go on; rerunning resumes every run from its cache.")
     p.add_argument("recordings", nargs="+", help="recordings (.bag files, dataset folders ...)")
     add_recipe_args(p, default="auto")
+    for a in p._actions:
+        if a.dest == "recipe":
+            a.help += " (default auto: the shipped recipe for the recording's format, e.g. .bag -> realsense_d435)"
     p.add_argument("--out", required=True, help="batch folder: DIR/<name>/ per recording, DIR/summary.{csv,html}")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=int, default=2, help="local worker processes, one thread each (default 2)")

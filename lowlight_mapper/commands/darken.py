@@ -24,7 +24,9 @@ def register(sub) -> None:
     p.add_argument("--start-exposure", type=float, default=None, help="schedule: exposure at the start (default dim)")
     p.add_argument("--end-exposure", type=float, default=None,
                    help="schedule: exposure at the darkest point (default very_dark)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument("--config", default=None, metavar="YAML",
+                   help="camera-model parameters (DarkenParams fields, strict); flags override them")
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default 0)")
     p.add_argument("--full-well", type=float, default=None, help="full-well capacity, electrons (default 6000)")
     p.add_argument("--read-noise", type=float, default=None, help="read noise, electrons rms (default 2.5)")
     p.add_argument("--gain", type=float, default=None, help="analog gain after the electrons (default 1)")
@@ -33,9 +35,30 @@ def register(sub) -> None:
     p.add_argument("--motion-blur", type=float, default=None, metavar="PX", help="motion blur length in pixels")
     p.add_argument("--format", dest="fmt", choices=["bag", "tum", "7scenes"], default=None,
                    help="output format (default: the input's)")
+    p.add_argument("--contact-sheet", default=None, metavar="PNG", help="also write a contact sheet of 8 frames of OUT")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     add_recipe_args(p)
     p.set_defaults(func=run)
+
+
+def load_params(path):
+    """:class:`DarkenParams` from a YAML mapping of its fields (unknown keys and wrong types are errors)."""
+    from pathlib import Path
+
+    import yaml
+
+    from ..config import from_dict
+    from ..errors import ConfigError, InputError
+    from ..synth.darken import DarkenParams
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "darken config not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError:
+        raise ConfigError(f"{path}: not valid YAML") from None
+    return from_dict(DarkenParams, data, str(path))
 
 
 def params_from_args(args):
@@ -43,7 +66,11 @@ def params_from_args(args):
 
     from ..synth.darken import LEVELS, DarkenParams
 
-    p = DarkenParams(seed=args.seed)
+    p = DarkenParams()
+    if getattr(args, "config", None):
+        p = load_params(args.config)
+    if args.seed is not None:
+        p = replace(p, seed=args.seed)
     if args.exposure is not None:
         p = replace(p, exposure=args.exposure)
     elif args.level is not None:
@@ -76,4 +103,9 @@ def run(args) -> int:
             if params.schedule != "constant" else f"exposure {params.exposure:g}")
     print(f"{args.input} ({fmt_in}, {n} frames) -> {out} ({args.fmt or fmt_in}), {what}, seed {params.seed}, "
           f"in {dt:.1f} s" + (", ground truth kept" if gt else ""))
+    if args.contact_sheet:
+        from ..synth.contact import sequence_contact_sheet
+
+        with open_sequence(out) as seq:
+            print(f"contact sheet: {sequence_contact_sheet(seq, args.contact_sheet)}")
     return 0

@@ -17,6 +17,7 @@ def register(sub) -> None:
     p.add_argument("--trajectory", default=None, help="TUM trajectory in the GT frame (for --crop observed)")
     p.add_argument("--intrinsics", default=None, help="intrinsics JSON (Intrinsics.to_dict, e.g. RUN/20_track/intrinsics.json)")
     p.add_argument("--depth-max", type=float, default=4.0, help="camera range for --crop observed (default 4 m)")
+    p.add_argument("--min-views", type=int, default=1, help="--crop observed: GT must be seen by this many cameras")
     p.add_argument("--samples", type=int, default=200000, help="points sampled per surface (default 200000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the metrics as JSON here")
@@ -47,7 +48,8 @@ def run(args) -> int:
         raise ConfigError("--threshold must be > 0 and --samples >= 100")
     try:
         r = evaluate_mesh(args.mesh, args.gt_mesh, threshold=args.threshold, samples=args.samples, icp=args.icp,
-                          crop=args.crop, trajectory=traj, intrinsics=intr, depth_max=args.depth_max, seed=args.seed)
+                          crop=args.crop, trajectory=traj, intrinsics=intr, depth_max=args.depth_max, seed=args.seed,
+                          min_views=args.min_views)
     except ValueError as e:
         raise InputError(args.mesh, str(e)) from None
     t = r["threshold_m"]

@@ -24,6 +24,7 @@ def register(sub) -> None:
     p.add_argument("--all-pairs", action="store_true", help="RPE over every start pose, not consecutive pairs")
     p.add_argument("--json", dest="json_out", default=None, metavar="OUT",
                    help="also write the numbers as JSON to OUT ('-' = stdout only)")
+    p.add_argument("--plot", default=None, metavar="PNG", help="save a top view and the error over time")
     add_recipe_args(p)
     p.set_defaults(func=run)
 
@@ -53,6 +54,8 @@ def load_groundtruth(path, recipe=None):
         from ..io.euroc import read_groundtruth_csv
 
         return read_groundtruth_csv(p), "EuRoC body poses (data.csv)"
+    if p.is_dir() and (p / "rgb.txt").is_file() and (p / "groundtruth.txt").is_file():
+        return Trajectory.read_tum(p / "groundtruth.txt"), "TUM folder groundtruth.txt"
     if p.is_file() and p.suffix.lower() not in (".bag",) and p.suffix.lower() not in (".mp4", ".avi", ".mov", ".mkv"):
         return Trajectory.read_tum(p), "TUM file"
     from ..io import open_sequence
@@ -91,6 +94,10 @@ def run(args) -> int:
         rpe_problem = e.problem
     out = {"est": str(est_path), "gt": str(args.gt), "gt_kind": gt_kind, "align": align, "max_dt": max_dt,
            "ate": a.to_dict(), "rpe": None if r is None else r.to_dict()}
+    if args.plot:
+        from ..evaluate.ate import plot_ate
+
+        plot_ate(a, args.plot, title=f"{est_path.name}: ATE rmse {a.rmse:.4f} m ({align})")
     if args.json_out == "-":
         print(json.dumps(out, indent=2))
         return 0
@@ -114,4 +121,6 @@ def run(args) -> int:
         tmp.write_text(json.dumps(out, indent=2) + "\n")
         tmp.replace(jp)
         print(f"wrote {jp}")
+    if args.plot:
+        print(f"wrote {args.plot}")
     return 0

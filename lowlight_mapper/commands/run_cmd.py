@@ -15,6 +15,9 @@ def register(sub) -> None:
         "skipped; a changed parameter reruns that stage and those after it.")
     p.add_argument("recording", help="recording: RealSense .bag, TUM RGB-D / 7-Scenes / EuRoC folder, images, video")
     add_recipe_args(p, default="auto")
+    for a in p._actions:
+        if a.dest == "recipe":
+            a.help += " (default auto: the shipped recipe for the recording's format, e.g. .bag -> realsense_d435)"
     p.add_argument("--out", default=None, help="run directory (default runs/<recording name>)")
     p.add_argument("--from", dest="from_stage", default=None, metavar="STAGE",
                    help=f"rerun this stage and every one after it ({STAGE_HELP})")
@@ -86,7 +89,10 @@ def run(args) -> int:
 
         raise InputError(recording, "no such recording")
     handler = add_log_file(out / "log.txt")
-    logging.getLogger("lowlight_mapper.commands").info("command: %s", shlex.join(["lowlight-mapper"] + sys.argv[1:]))
+    cmd = sys.argv[1:] if Path(sys.argv[0]).name == "lowlight-mapper" else [
+        "run", str(recording), "--out", str(out), *(["--recipe", str(args.recipe)] if args.recipe else []),
+        *[f"--set={o}" for o in args.overrides]]
+    logging.getLogger("lowlight_mapper.commands").info("command: %s", shlex.join(["lowlight-mapper"] + cmd))
     try:
         summary = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
                                overrides=args.overrides, report=not args.no_report)

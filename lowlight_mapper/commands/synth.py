@@ -23,12 +23,17 @@ def register(sub) -> None:
                    help="second visit: move the east-bay free-standing wall by M metres along +y (e.g. 0.1)")
     p.add_argument("--lamps", type=int, default=None, help="work lamps in the lit bay (0-6; default 3)")
     p.add_argument("--ambient", type=float, default=None,
-                   help="ambient irradiance, linear (default 0.006: mean grey ~5-20 in the unlit zones)")
+                   help="ambient irradiance, linear (default 0.02: mean grey ~10-20 in the unlit zones)")
     p.add_argument("--flicker", type=float, default=None, help="lamp flicker amplitude 0-0.5 (default 0)")
     p.add_argument("--exposure", type=float, default=None, help="camera exposure multiplier (default 1)")
     p.add_argument("--speed", type=float, default=None, help="robot speed m/s (default: one lap, 0.3-1.0)")
     p.add_argument("--no-depth-noise", action="store_true", help="exact depth (no RealSense error model)")
+    p.add_argument("--texture-size", type=int, default=None, choices=[128, 256, 512, 1024],
+                   help="texels per texture tile side (default 512)")
+    p.add_argument("--shadow-size", type=int, default=512, help="shadow cube-map texels per side (0 = no shadows)")
     p.add_argument("--workers", type=int, default=None, help="frames rendered at once (default: threads, max 4)")
+    p.add_argument("--contact-sheet", default=None, metavar="PNG",
+                   help="also write a contact sheet of 8 frames along the path (read back from the recording)")
     p.add_argument("--overwrite", action="store_true", help="replace the output if it exists")
     p.set_defaults(func=run)
 
@@ -46,7 +51,8 @@ def run(args) -> int:
     out = Path(args.out)
     fmt = args.fmt or ("bag" if out.suffix.lower() == ".bag" else "tum")
     site = SiteConfig()
-    changes = {k: v for k, v in (("lamps", args.lamps), ("ambient", args.ambient), ("flicker", args.flicker))
+    changes = {k: v for k, v in (("lamps", args.lamps), ("ambient", args.ambient), ("flicker", args.flicker),
+                                             ("texture_size", args.texture_size))
                if v is not None}
     site = replace(site, **changes)
     camera = CameraModel() if args.exposure is None else CameraModel(exposure=args.exposure)
@@ -55,9 +61,17 @@ def run(args) -> int:
     t0 = time.perf_counter()
     written = generate(out, frames=args.frames, seed=args.seed, fmt=fmt, width=args.width, height=args.height,
                        moved_wall_offset_m=args.moved_wall, site=site, path=path, camera=camera, depth_noise=depth,
-                       overwrite=args.overwrite, workers=args.workers)
+                       overwrite=args.overwrite, workers=args.workers,
+                       shadow_size=args.shadow_size)
     dt = time.perf_counter() - t0
     print(f"wrote {written} ({fmt}, {args.frames} frames {args.width}x{args.height}, seed {args.seed}"
           + (f", wall moved {args.moved_wall:+.3f} m" if args.moved_wall else "")
           + f") with ground truth in {dt:.1f} s ({args.frames / dt:.1f} frames/s)")
+    if args.contact_sheet:
+        from ..io import open_sequence
+        from ..synth.contact import sequence_contact_sheet
+
+        with open_sequence(written) as seq:
+            sheet = sequence_contact_sheet(seq, args.contact_sheet)
+        print(f"contact sheet: {sheet}")
     return 0

@@ -59,6 +59,13 @@ def set_threads_from_env() -> None:
             torch.set_num_threads(int(n))
 
 
+def _flush_denormals() -> None:
+    """Denormal floats make CPU convolutions up to 30x slower (seen with the Zero-DCE weights)."""
+    import torch
+
+    torch.set_flush_denormal(True)
+
+
 class Enhancer:
     """Enhances frames; stateful only for temporal smoothing (:meth:`reset` between recordings).
 
@@ -158,12 +165,19 @@ class UVLEEnhancer(Enhancer):
         from .uvle import load_weights
 
         set_threads_from_env()
+        _flush_denormals()
         self.dev = _torch_device(cfg.device)
         if net is None:
             net, self.meta = load_weights(cfg.weights)
         else:
             self.meta = {}
         self.net = net.to(self.dev).eval()
+        if self.dev.type == "cpu":
+            import torch
+
+            # NHWC convolutions are ~30 % cheaper on CPU here, and the maps come out in the
+            # (h, w, n) order the OpenCV resize wants
+            self.net = self.net.to(memory_format=torch.channels_last)
         self.downscale = cfg.downscale if downscale is None else downscale
         self._prev = None  # smoothed maps of the previous frame
 
@@ -179,7 +193,27 @@ class UVLEEnhancer(Enhancer):
             h, w = x.shape[-2:]
             hs, ws = max(1, round(h / self.downscale)), max(1, round(w / self.downscale))
             x = F.interpolate(x, size=(hs, ws), mode="area")
+        if self.dev.type == "cpu":
+            import torch
+
+            x = x.contiguous(memory_format=torch.channels_last)
         return self.net.maps(x)[:, :n]
+
+    def _smooth(self, maps):
+        """Exponential smoothing of the maps over frames (in order), ``temporal_smoothing`` = weight of the past."""
+        import torch
+
+        a = self.cfg.temporal_smoothing
+        if a <= 0:
+            return maps
+        sm = []
+        for b in range(maps.shape[0]):
+            m = maps[b : b + 1]
+            if self._prev is not None and self._prev.shape == m.shape:
+                m = a * self._prev + (1.0 - a) * m
+            self._prev = m
+            sm.append(m)
+        return torch.cat(sm, 0)
 
     def _enhance_grey(self, greys, colors):
         import torch
@@ -188,31 +222,54 @@ class UVLEEnhancer(Enhancer):
         from .uvle import apply_maps
 
         out: list[np.ndarray] = []
-        # frames of one size form one batch
+        n = self.cfg.iterations
         i = 0
-        while i < len(greys):
+        while i < len(greys):  # frames of one size form one batch
             j = i + 1
             while j < len(greys) and greys[j].shape == greys[i].shape:
                 j += 1
             with torch.inference_mode():
                 x = _stack(greys[i:j], self.dev)
-                maps = self.maps_lowres(x)
-                a = self.cfg.temporal_smoothing
-                if a > 0:
-                    sm = []
-                    for b in range(maps.shape[0]):
-                        m = maps[b : b + 1]
-                        if self._prev is not None and self._prev.shape == m.shape:
-                            m = a * self._prev + (1.0 - a) * m
-                        self._prev = m
-                        sm.append(m)
-                    maps = torch.cat(sm, 0)
-                if maps.shape[-2:] != x.shape[-2:]:
-                    maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
-                y = apply_maps(x, maps, self.cfg.iterations, self.cfg.update)
-            out += list(y[:, 0].float().cpu().numpy())
+                maps = self._smooth(self.maps_lowres(x)) if n > 0 else None
+                if maps is None:
+                    out += [g.copy() for g in greys[i:j]]
+                elif self.dev.type == "cpu":
+                    # CPU: OpenCV's bilinear resize (same half-pixel convention as F.interpolate with
+                    # align_corners=False) and in-place numpy updates are ~3x faster than torch here
+                    out += [_apply_cpu(g, m, n, self.cfg.update) for g, m in zip(greys[i:j], maps.numpy())]
+                else:
+                    if maps.shape[-2:] != x.shape[-2:]:
+                        maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
+                    y = apply_maps(x, maps, n, self.cfg.update)
+                    out += list(y[:, 0].float().cpu().numpy())
             i = j
         return out
+
+
+def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str) -> np.ndarray:
+    """Upsample ``(n, h, w)`` maps to the grey image's size and apply the ``n`` updates in place."""
+    import cv2
+
+    h, w = grey.shape
+    m = np.ascontiguousarray(maps_small.transpose(1, 2, 0))
+    if m.shape[:2] != (h, w):
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+    if m.ndim == 2:
+        m = m[..., None]
+    y = grey.astype(np.float32, copy=True)
+    t = np.empty_like(y)
+    for k in range(n):
+        r = m[..., k]
+        if update == "bounded":
+            np.subtract(1.0, y, out=t)
+            t *= y
+            t *= r
+            y += t
+        else:
+            np.exp(r, out=t)
+            y *= t
+            np.clip(y, 0.0, 1.0, out=y)
+    return y
 
 
 class PeerEnhancer(Enhancer):
@@ -223,6 +280,7 @@ class PeerEnhancer(Enhancer):
         from .peers import load_peer
 
         set_threads_from_env()
+        _flush_denormals()
         self.dev = _torch_device(cfg.device)
         # Zero-DCE++ estimates its map at 1/downscale like our fast path (authors' default 12)
         scale = max(1, cfg.downscale) if cfg.method == "zero-dce-pp" else 1

@@ -132,9 +132,7 @@ def lime(grey: np.ndarray, color: np.ndarray | None = None, alpha: float = 0.15,
     small = cv2.resize(t0, (max(2, round(w * s)), max(2, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else t0
     t_small = lime_illumination(small, alpha)
     t = cv2.resize(t_small, (w, h), interpolation=cv2.INTER_LINEAR) if s < 1 else t_small
-    # keep the refined map an upper bound of the image where it matters: T >= max channel would be
-    # the full LIME constraint; the upsampled map is floored to avoid division blow-ups
-    t = np.maximum(t, floor)
+    t = np.maximum(t, floor)  # floor the map: no division blow-up in black regions
     return np.clip(grey / np.power(t, gamma_t), 0.0, 1.0).astype(np.float32)
 
 

@@ -23,6 +23,18 @@ log = logging.getLogger(__name__)
 VERSION = 1
 
 
+def __getattr__(name: str):
+    """``STAGE_VERSION`` (read by the pipeline's cache key): the code version plus a digest of the
+    shipped weights, so that new shipped weights re-run the stage. Computed lazily (PEP 562)."""
+    if name == "STAGE_VERSION":
+        import hashlib
+
+        p = Path(__file__).resolve().parent.parent / "weights" / "uvle_net.pt"  # no torch import here
+        digest = hashlib.sha256(p.read_bytes()).hexdigest()[:12] if p.is_file() else "noweights"
+        return f"{VERSION}-{digest}"
+    raise AttributeError(name)
+
+
 def _batches(frames: Iterable, size: int) -> Iterator[list]:
     buf = []
     for f in frames:

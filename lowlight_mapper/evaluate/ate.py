@@ -177,7 +177,7 @@ def _pairs(gt_poses: np.ndarray, delta: float, unit: str, all_pairs: bool, rel_t
         out = []
         i = 0
         while i < n - 1:
-            j = int(np.searchsorted(s, s[i] + delta, side="left"))
+            j = int(np.searchsorted(s, s[i] + delta - 1e-9 * max(delta, 1.0), side="left"))  # float slack
             if j >= n:
                 break
             if abs((s[j] - s[i]) - delta) <= rel_tol * delta:
@@ -216,3 +216,43 @@ def rpe(est: Trajectory, gt: Trajectory, delta: float = 1, unit: str = "frames",
     re = rotation_angle_deg(err[:, :3, :3])
     return RpeResult(trans=_stats(te), rot=_stats(re), n_pairs=int(len(pairs)), delta=float(delta), unit=unit,
                      align=align, scale=float(sim.s), pairs=pairs, trans_errors=te, rot_errors_deg=re)
+
+
+def plot_ate(result: AteResult, out_path, title: str = "") -> "Path":
+    """Save a PNG: top view (the ground truth's two widest axes) of truth and aligned estimate
+    with the error as colour, and the ATE over time. Written atomically."""
+    from pathlib import Path
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(out_path)
+    g, e, err = result.gt_xyz, result.est_aligned_xyz, result.errors
+    ax_ids = np.argsort(-np.ptp(g, axis=0))[:2]
+    a, b = sorted(int(i) for i in ax_ids)
+    names = "xyz"
+    fig = Figure(figsize=(11, 4.8), dpi=110)
+    FigureCanvasAgg(fig)
+    ax1 = fig.add_subplot(1, 2, 1)
+    ax1.plot(g[:, a], g[:, b], "-", color="0.3", lw=1.2, label="ground truth")
+    sc = ax1.scatter(e[:, a], e[:, b], c=err, s=4, cmap="viridis", label=f"estimate ({result.align})")
+    fig.colorbar(sc, ax=ax1, label="ATE [m]")
+    ax1.set_xlabel(f"{names[a]} [m]")
+    ax1.set_ylabel(f"{names[b]} [m]")
+    ax1.set_aspect("equal", adjustable="datalim")
+    ax1.legend(loc="best", fontsize=8)
+    ax1.set_title(title or f"ATE rmse {result.rmse:.4f} m, {result.n_matched} poses")
+    ax2 = fig.add_subplot(1, 2, 2)
+    t = result.timestamps - result.timestamps[0]
+    ax2.plot(t, err, lw=1.0)
+    ax2.axhline(result.rmse, color="C3", ls="--", lw=1.0, label=f"rmse {result.rmse:.4f} m")
+    ax2.set_xlabel("time [s]")
+    ax2.set_ylabel("ATE [m]")
+    ax2.legend(loc="best", fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp)
+    tmp.replace(out)
+    return out

@@ -187,7 +187,7 @@ def histogram_png(sd: np.ndarray, threshold: float, vmax: float, path: str | Pat
     for val in np.linspace(-vmax, vmax, 5):
         x = ml + int(pw * (val + vmax) / (2 * vmax))
         cv2.line(img, (x, mt + ph), (x, mt + ph + 5), (0, 0, 0), 1)
-        cv2.putText(img, f"{val * 100:+.0f} cm" if abs(val) > 1e-9 else "0", (x - 28, mt + ph + 22),
+        cv2.putText(img, f"{val * 100:+.3g} cm" if abs(val) > 1e-9 else "0", (x - 28, mt + ph + 22),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     for val in (-threshold, threshold):
         x = ml + int(pw * (val + vmax) / (2 * vmax))

@@ -14,8 +14,11 @@ the nearest point when it is a point cloud:
 A partial scan is not penalised for walls it never saw when GT is cropped first (``crop``):
 ``"bbox"`` keeps GT samples inside the reconstruction's axis-aligned box grown by 2 x threshold;
 ``"observed"`` keeps GT samples that at least one camera of the trajectory saw (inside the image, in
-the depth range and not hidden behind other GT surface: ray-cast visibility). ``"none"`` uses all
-of GT. The result says which was used. ``icp=True`` first aligns the reconstruction to GT
+the depth range and not hidden behind other GT surface: ray-cast visibility; ``min_views`` sets
+how many cameras must have seen it). ``"none"`` uses all of GT. With a crop, GT is sampled densely
+enough that about ``samples`` points fall within 0.5 m of the reconstruction's box, so a small
+scan of a big site is still measured with enough samples; ``gt_kept_fraction`` is the share of
+those that survive the crop. The result says which was used. ``icp=True`` first aligns the reconstruction to GT
 (point-to-plane ICP with a Tukey kernel, coarse to fine), reporting the transform.
 """
 
@@ -103,8 +106,9 @@ def icp_align(source_pts: np.ndarray, target_pts: np.ndarray, threshold: float, 
 
 
 def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intrinsics, depth_min: float = 0.1,
-                  depth_max: float = 4.0, tol: float = 0.03, max_views: int = 150) -> np.ndarray:
-    """Which ``points`` (on ``gt_mesh``) some camera saw: in the image, depth range, not occluded."""
+                  depth_max: float = 4.0, tol: float = 0.03, max_views: int = 150, min_views: int = 1) -> np.ndarray:
+    """Which ``points`` (on ``gt_mesh``) at least ``min_views`` of the cameras (at most ``max_views``
+    of them, evenly spread) saw: in the image, in the depth range, not occluded."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -118,7 +122,7 @@ def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intri
     s = 0.5
     w, h = int(round(k.width * s)), int(round(k.height * s))
     Ks = np.array([[k.fx * s, 0, (k.cx + 0.5) * s - 0.5], [0, k.fy * s, (k.cy + 0.5) * s - 0.5], [0, 0, 1]])
-    seen = np.zeros(len(points), bool)
+    seen = np.zeros(len(points), np.int32)
     for wfc in T:
         cfw = np.linalg.inv(wfc)
         rays = scene.create_rays_pinhole(o3c.Tensor(Ks), o3c.Tensor(cfw), w, h)
@@ -137,8 +141,8 @@ def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intri
         ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         idx = np.nonzero(ok)[0]
         vis = z[idx] <= zmap[v[idx], u[idx]] + tol
-        seen[idx[vis]] = True
-    return seen
+        seen[idx[vis]] += 1
+    return seen >= min_views
 
 
 def distance_to(points: np.ndarray, mesh=None, cloud: np.ndarray | None = None,
@@ -190,7 +194,7 @@ def surface_metrics(rec_pts: np.ndarray, gt_pts: np.ndarray, threshold: float, r
 
 def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 0.02, samples: int = 200000,
                   icp: bool = False, crop: str = "none", trajectory=None, intrinsics=None,
-                  depth_max: float = 4.0, seed: int = 0) -> dict:
+                  depth_max: float = 4.0, seed: int = 0, min_views: int = 1) -> dict:
     """Evaluate a reconstructed mesh (or point cloud) against a GT mesh; returns a JSON-able dict.
 
     ``crop="observed"`` needs ``trajectory`` (a :class:`~lowlight_mapper.geometry.Trajectory` in
@@ -202,6 +206,20 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
         raise ValueError(f"crop must be one of {CROPS}, got {crop!r}")
     rec_pts, rec_mesh = load_surface(rec_path, samples, seed)
     gt_pts, gt_mesh = load_surface(gt_path, samples, seed + 1)
+    if crop != "none" and gt_mesh is not None:
+        # a partial scan of a big GT: sample GT more densely so ~``samples`` land near the scan
+        lo, hi = rec_pts.min(axis=0) - 0.5, rec_pts.max(axis=0) + 0.5
+        n_try = samples
+        while True:
+            inside = np.all((gt_pts >= lo) & (gt_pts <= hi), axis=1)
+            k = int(inside.sum())
+            if k >= 0.8 * samples or n_try >= 20_000_000 or k == len(gt_pts):
+                break
+            n_try = int(min(20_000_000, n_try * min(50.0, 1.2 * samples / max(k, 1))))
+            gt_pts = sample_surface(np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.triangles), n_try, seed + 1)
+        if k < len(gt_pts):
+            gt_pts = gt_pts[inside]
+            log.info("GT sampled with %d points, %d near the reconstruction", n_try, k)
     out: dict = {"reconstruction": str(rec_path), "ground_truth": str(gt_path), "crop": crop, "icp": None,
                  "samples": samples, "seed": seed}
     if icp:
@@ -210,6 +228,7 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
         out["icp"] = info
         log.info("ICP: fitness %.3f, rmse %.4f m", info["fitness"], info["inlier_rmse"])
     n_gt = len(gt_pts)
+    out["gt_samples_near_reconstruction"] = n_gt
     if crop == "bbox":
         m = 2 * threshold
         lo, hi = rec_pts.min(axis=0) - m, rec_pts.max(axis=0) + m
@@ -222,7 +241,9 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
         wfc = trajectory.world_from_cam
         if icp:  # cameras live in the reconstruction frame: move them with it
             wfc = np.einsum("ij,njk->nik", T, wfc)
-        gt_pts = gt_pts[observed_mask(gt_mesh, gt_pts, wfc, intrinsics, depth_max=depth_max, tol=max(threshold, 0.02))]
+        gt_pts = gt_pts[observed_mask(gt_mesh, gt_pts, wfc, intrinsics, depth_max=depth_max, tol=max(threshold, 0.02),
+                                      min_views=min_views)]
+        out["min_views"] = min_views
     if len(gt_pts) == 0:
         raise ValueError(f"no ground-truth samples left after crop={crop!r}: are the meshes in the same frame?")
     out["gt_kept_fraction"] = round(len(gt_pts) / n_gt, 4)

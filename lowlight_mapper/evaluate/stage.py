@@ -13,7 +13,8 @@
 The refined trajectory (``30_refine/trajectory.tum``) is aligned to the ground truth as
 ``cfg.align`` says (``sim3`` also reports the rigid ``se3`` ATE beside it: an RGB-D run should
 show both close). The mesh (``50_export/mesh.ply``, else ``40_fuse/mesh.ply``) is moved into the
-ground-truth frame with the trajectory alignment (rigid for depth cameras, whose meshes are metric) (and the inverse of a site-frame transform
+ground-truth frame by the rigid transform that best maps the estimated poses onto the true ones
+(:func:`pose_alignment`; depth meshes are metric; without depth the ATE alignment) (and the inverse of a site-frame transform
 the fuse stage applied), optionally refined by ICP, then compared with ``seq.gt_mesh_path``
 (accuracy / completeness / F-score at ``cfg.fscore_threshold``; ``cfg.mesh_crop="observed"`` keeps
 the ground-truth surface some camera of the ground-truth path saw, so unvisited rooms do not count).
@@ -55,6 +56,28 @@ def _trajectory_metrics(cfg: EvaluateConfig, est: Trajectory, gt: Trajectory) ->
     except InputError as e:
         log.warning("RPE not computed: %s", e)
     return out
+
+
+def pose_alignment(est: Trajectory, gt: Trajectory, max_dt: float = 0.02) -> np.ndarray:
+    """Rigid ``gt_from_est`` (4x4) fitted to whole poses: chordal mean rotation, then mean translation.
+
+    Umeyama on positions alone leaves the rotation about a nearly straight path undetermined (a robot
+    driving down a corridor): the mesh would be rolled about the path and its walls miss the truth
+    by decimetres. Orientations pin that down: ``R = argmin sum ||R E_i - G_i||_F``, ``t = mean(g_i - R e_i)``.
+    """
+    from ..geometry import associate_timestamps
+
+    ia, ib = associate_timestamps(est.timestamps, gt.timestamps, max_dt)
+    if len(ia) == 0:
+        raise InputError(None, "no estimated pose has ground truth within max_dt")
+    E, G = est.world_from_cam[ia], gt.world_from_cam[ib]
+    M = np.einsum("nij,nkj->ik", G[:, :3, :3], E[:, :3, :3])  # sum G_R E_R^T
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = (G[:, :3, 3] - E[:, :3, 3] @ R.T).mean(0)
+    return T
 
 
 def tracking_summary(track_dir: Path | None) -> dict:
@@ -164,10 +187,10 @@ def evaluate_stage(cfg: EvaluateConfig, seq, run: dict, out_dir: str | Path) -> 
         tm = _trajectory_metrics(cfg, est, gt)
         a = tm.pop("_ate")
         world_from_est = a.alignment.matrix()
-        if "ate_se3" in tm and getattr(seq, "has_depth", False):
-            # a depth camera's mesh is metric: move it rigidly (a Sim(3) scale error of the trajectory
-            # fit, ~1-2% on a short path, would shift walls metres away from the centroid by centimetres)
-            world_from_est = np.asarray(tm["ate_se3"]["alignment"], dtype=np.float64)
+        if getattr(seq, "has_depth", False):
+            # a depth camera's mesh is metric: move it rigidly, by the whole poses (see pose_alignment)
+            world_from_est = pose_alignment(est, gt, cfg.max_dt)
+            metrics["mesh_alignment"] = "rigid, from poses"
         metrics.update({
             "trajectory": str(est_file),
             "ate_rmse_m": a.rmse, "ate_mean_m": a.mean, "ate_median_m": a.median, "ate_max_m": a.max,

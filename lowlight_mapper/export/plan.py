@@ -9,7 +9,8 @@ percentile of heights): triangles wholly above the cut (ceilings, beams) are lef
 plan shows the floor, the furniture and the walls' cut tops. Shading is by height
 (a colour ramp from floor to the top, with a legend in metres) or by the mesh's vertex colours,
 both modulated by a light hill-shade from the surface normal so walls and edges stand out. A scale
-bar in metres and the x/y axis arrows (x = east, y = north of the plan) are drawn. No
+bar in metres, the x/y axis arrows of the frame (in the site frame: walls along x/y) and the
+camera path (red) are drawn. No
 OffscreenRenderer / OpenGL is needed.
 """
 
@@ -39,13 +40,16 @@ def basis_for_up(up: np.ndarray) -> np.ndarray:
 
 
 def rasterise_top(vertices_plan: np.ndarray, faces: np.ndarray, attrs: np.ndarray, px_per_m: float,
-                  margin_px: int = 10) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+                  margin_px: int = 10, extra_xy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
     """Top-most surface per pixel: (height (H, W) NaN = empty, attrs (H, W, K), (x0, y1) of pixel (0, 0)).
 
     ``vertices_plan`` (N, 3) are plan coordinates (x, y, height) in metres; ``attrs`` (N, K) floats.
     """
     v = np.asarray(vertices_plan, dtype=np.float64)
     lo, hi = v[:, :2].min(axis=0), v[:, :2].max(axis=0)
+    if extra_xy is not None and len(extra_xy):  # e.g. the camera path: keep it inside the image
+        lo = np.minimum(lo, np.asarray(extra_xy)[:, :2].min(axis=0))
+        hi = np.maximum(hi, np.asarray(extra_xy)[:, :2].max(axis=0))
     W = int(math.ceil((hi[0] - lo[0]) * px_per_m)) + 2 * margin_px + 1
     H = int(math.ceil((hi[1] - lo[1]) * px_per_m)) + 2 * margin_px + 1
     x0, y1 = lo[0] - margin_px / px_per_m, hi[1] + margin_px / px_per_m
@@ -148,7 +152,10 @@ def render_plan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
         keep = v[f, 2].min(axis=1) <= zcut
         if keep.any():
             f = f[keep]
-    ext = v[:, :2].max(axis=0) - v[:, :2].min(axis=0)
+    ext = v[f.reshape(-1), :2].max(axis=0) - v[f.reshape(-1), :2].min(axis=0) if len(f) else np.ones(2)
+    if trajectory_xyz is not None and len(trajectory_xyz) > 1:
+        allxy = np.concatenate([v[:, :2], (np.asarray(trajectory_xyz) @ R.T)[:, :2]])
+        ext = allxy.max(axis=0) - allxy.min(axis=0)
     if max(ext) * px_per_m > max_px:
         new = max_px / max(ext)
         log.info("plan: %.0f px/m would make a %d px image; using %.1f px/m", px_per_m, int(max(ext) * px_per_m), new)
@@ -161,7 +168,8 @@ def render_plan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
     use_color = shading == "color" and colors is not None and len(colors) == len(v)
     attrs = np.concatenate([vn, np.asarray(colors, dtype=np.float64)[:, :3] if use_color else np.zeros((len(v), 3))], 1)
-    height, att, (x0, y1) = rasterise_top(v, f, attrs, px_per_m)
+    tp = None if trajectory_xyz is None or len(trajectory_xyz) < 2 else np.asarray(trajectory_xyz) @ R.T
+    height, att, (x0, y1) = rasterise_top(v, f, attrs, px_per_m, extra_xy=tp)
     H, W = height.shape
     empty = np.isnan(height)
     if zcut is not None:
@@ -189,8 +197,7 @@ def render_plan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     if wall.any():
         wall = cv2.dilate(wall.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         img[wall] = (40, 40, 40)
-    if trajectory_xyz is not None and len(trajectory_xyz) > 1:
-        tp = np.asarray(trajectory_xyz) @ R.T
+    if tp is not None:
         pts = np.stack([(tp[:, 0] - x0) * px_per_m, (y1 - tp[:, 1]) * px_per_m], 1).round().astype(np.int32)
         cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, (40, 40, 230), max(1, int(px_per_m / 100)), cv2.LINE_AA)
     # frame for annotations
@@ -214,7 +221,7 @@ def render_plan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     cv2.arrowedLine(canvas, (ox, oy), (ox + L, oy), (0, 0, 200), 2, cv2.LINE_AA, tipLength=0.25)
     cv2.arrowedLine(canvas, (ox, oy), (ox, oy - L), (0, 150, 0), 2, cv2.LINE_AA, tipLength=0.25)
     cv2.putText(canvas, "x", (ox + L + 3, oy + 5), font, fs, (0, 0, 200), 1, cv2.LINE_AA)
-    cv2.putText(canvas, "y (N)", (ox - 18, oy - L - 6), font, fs, (0, 150, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, "y", (ox - 4, oy - L - 6), font, fs, (0, 150, 0), 1, cv2.LINE_AA)
     # height legend
     if not use_color:
         lx, ly0, ly1 = W + 20, 20, min(H - 10, 260)

@@ -42,6 +42,7 @@ img{max-width:100%;height:auto} .note{color:#777;font-size:13px}
 .card b{display:block;font-size:20px} .card span{font-size:12px;color:#666}
 .thumbs{display:grid;grid-template-columns:repeat(2,1fr);gap:6px} .thumbs figure{margin:0}
 figcaption{font-size:12px;color:#555}
+details{margin:6px 0} summary{cursor:pointer;font-weight:600;font-size:14px}
 """
 
 # sets data-figures on <body> once every image decoded (checked by the headless-browser test)
@@ -161,7 +162,8 @@ def trajectory_section(root: Path, summary: dict) -> str:
 
     from ..pipeline import best_trajectory_path
 
-    src = best_trajectory_path(root)
+    rel = ((summary.get("files") or {}).get("trajectory.tum") or {}).get("from")
+    src = root / rel if rel and (root / rel).is_file() else best_trajectory_path(root)
     if src is None:
         return _note("no trajectory in this run")
     est = Trajectory.read_tum(src)
@@ -479,35 +481,70 @@ def timings_section(summary: dict) -> str:
                                                         f"{summary.get('wall_seconds', 0):.1f} s")
 
 
+HEADLINE = (("ate_rmse_m", "ATE RMSE", "m"), ("ate_se3_rmse_m", "ATE (SE(3))", "m"), ("vo_ate_rmse_m", "VO ATE", "m"),
+            ("rpe_trans_rmse_m", "RPE trans", "m"), ("fscore", "mesh F-score", ""), ("accuracy_m", "accuracy", "m"),
+            ("completeness_m", "completeness", "m"))
+
+
+def _stage_seconds(summary: dict) -> float:
+    return float(sum(float(s.get("seconds") or 0) for s in (summary.get("stages") or {}).values()))
+
+
 def numbers_section(summary: dict) -> str:
+    """Headline cards: accuracy against ground truth (when known), the recording, the run's totals."""
     m = summary.get("metrics") or {}
     cards = []
-    for key, label, unit in (("ate_rmse_m", "ATE RMSE", "m"), ("rpe_trans_rmse_m", "RPE trans", "m"),
-                             ("fscore", "mesh F-score", ""), ("accuracy_m", "accuracy", "m"),
-                             ("completeness_m", "completeness", "m")):
+    for key, label, unit in HEADLINE:
         v = m.get(key)
-        if isinstance(v, (int, float)):
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if key == "fscore" and m.get("fscore_threshold_m"):
+                label += f" @{m['fscore_threshold_m'] * 100:.0f} cm"
             cards.append(f'<div class="card"><b>{_fmt(float(v))} {unit}</b><span>{label}</span></div>')
     info = summary.get("info") or {}
-    for key, label in (("frames", "frames"), ("sensor", "sensor"), ("rate_hz", "Hz")):
-        if key in info:
-            cards.append(f'<div class="card"><b>{_fmt(info[key])}</b><span>{label}</span></div>')
-    html_cards = f'<div class="cards">{"".join(cards)}</div>' if cards else ""
-    parts = [html_cards]
+    res = info.get("resolution")
+    for value, label in ((info.get("frames"), "frames"), (info.get("sensor"), "sensor"),
+                         (f"{res[0]}x{res[1]}" if res else None, "resolution"),
+                         (f"{info['rate_hz']:.0f} Hz" if info.get("rate_hz") else None, "rate"),
+                         (f"{_stage_seconds(summary):.0f} s", "time of all stages")):
+        if value is not None:
+            cards.append(f'<div class="card"><b>{_fmt(value)}</b><span>{label}</span></div>')
+    out = f'<div class="cards">{"".join(cards)}</div>'
+    st = summary.get("stages", {})
+    refine = (st.get("30_refine") or {}).get("outputs") or {}
+    fuse = (st.get("40_fuse") or {}).get("outputs") or {}
+    track = (st.get("20_track") or {}).get("outputs") or {}
+    rows = [(k, v) for k, v in (
+        ("frames with a pose", track.get("with_pose")), ("tracking lost (frames)", track.get("lost")),
+        ("keyframes", refine.get("keyframes", track.get("keyframes"))), ("loop closures", refine.get("loops_found")),
+        ("sparse points", refine.get("points")), ("mesh triangles", fuse.get("triangles")),
+        ("mesh area (m²)", fuse.get("area_m2"))) if v is not None]
+    if rows:
+        out += _table(rows)
+    if not m:
+        out += _note("No ground truth with this recording: no accuracy figures.")
+    return out
+
+
+def all_numbers_section(summary: dict) -> str:
+    """Everything of report.json, folded: metrics, stage outputs, files, the recording."""
+    m = summary.get("metrics") or {}
+    info = summary.get("info") or {}
+    parts = []
     if m:
-        parts.append("<h3>metrics (60_evaluate/metrics.json)</h3>" + _table(flatten(m)))
+        parts.append("<details><summary>metrics (60_evaluate/metrics.json)</summary>" + _table(flatten(m)) + "</details>")
     stage_rows = []
     for name, st in summary.get("stages", {}).items():
         for k, v in flatten(st.get("outputs") or {}):
             stage_rows.append((f"{name}.{k}", v))
     if stage_rows:
-        parts.append("<h3>stage outputs</h3>" + _table(stage_rows))
+        parts.append("<details><summary>stage outputs</summary>" + _table(stage_rows) + "</details>")
     files = [(k, f"{v['bytes'] / 1e6:.2f} MB (from {html.escape(v['from'])})") for k, v in
              (summary.get("files") or {}).items()]
     if files:
-        parts.append("<h3>files</h3>" + _table(files))
-    parts.append("<h3>recording</h3>" + _table(flatten({k: v for k, v in info.items() if k != "extra"})))
-    return "".join(parts)
+        parts.append("<details open><summary>files</summary>" + _table(files) + "</details>")
+    parts.append("<details><summary>recording</summary>" +
+                 _table(flatten({k: v for k, v in info.items() if k != "extra"})) + "</details>")
+    return "".join(parts) + _note("The same numbers are in report.json beside this page.")
 
 
 # --------------------------------------------------------------------------------------------
@@ -526,6 +563,7 @@ def render_report(root: str | Path, summary: dict) -> str:
         ("Darkest frames, before and after", "darkest", lambda: thumbnails_section(root, summary)),
         ("Plan view of the mesh", "plan", lambda: plan_section(root)),
         ("Stage timings", "timings", lambda: timings_section(summary)),
+        ("All numbers", "all-numbers", lambda: all_numbers_section(summary)),
     ]
     body = []
     for title, sid, fn in sections:

@@ -1,8 +1,8 @@
 """Site frame: fit the floor plane, make z point up, line walls up with x/y.
 
-The floor is the lowest large plane whose normal is near the "down" direction of the cameras
-(the mean of the cameras' +y axes: OpenCV y points down in the image, and robots and hand-held
-rigs keep the camera roughly level). Planes are found by RANSAC (``segment_plane``) among points
+The floor is the lowest large plane whose normal is within 35 degrees of the "down" direction of
+the cameras (the mean of the cameras' +y axes: OpenCV y points down in the image; robots keep the
+camera about level, hand-held cameras pitch down by 20-30 degrees, hence the wide cone). Planes are found by RANSAC (``segment_plane``) among points
 whose normals are near vertical; the floor is the lowest (along down) of those holding at least a
 quarter of the points of the biggest one, and it has to lie below the cameras. The heading is
 fixed by the dominant wall direction (circular mean of 4x the horizontal normal angle, a
@@ -41,7 +41,7 @@ def _fit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def fit_site_frame(points: np.ndarray, normals: np.ndarray | None, world_from_cam: np.ndarray,
-                   voxel: float = 0.05, max_tilt_deg: float = 25.0, seed: int = 0) -> tuple[np.ndarray, dict]:
+                   voxel: float = 0.05, max_tilt_deg: float = 35.0, seed: int = 0) -> tuple[np.ndarray, dict]:
     """Return ``site_from_world`` (4x4) and what was found (floor normal, inliers, heading).
 
     ``points``/``normals`` (N, 3): a fused point cloud or mesh vertices in the world frame.

@@ -2,3 +2,4 @@
 
 from .base import Frame, Sequence  # noqa: F401
 from .open import detect_format, open_sequence  # noqa: F401
+from .write import WRITE_FORMATS, write_sequence  # noqa: F401

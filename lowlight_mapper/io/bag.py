@@ -17,7 +17,7 @@ topic                                                      message
 ``/device_0/sensor_0/Depth_0/tf/0``                        geometry_msgs/Transform (extrinsics to group 0)
 ``/device_0/sensor_0/Depth_0/image/data``                  sensor_msgs/Image ``mono16`` (Z16)
 ``/device_0/sensor_0/Depth_0/image/metadata``              KeyValue per frame
-``/device_0/sensor_1/...Color_0/...``                      the same for the ``RGB Camera`` (``rgb8``)
+``/device_0/sensor_1/Color_0/...``                         the same for the ``RGB Camera`` (``rgb8``; sensor_0 without depth)
 ``/lowlight_mapper/info``                                  std_msgs/String, JSON: time origin, frame count
 =========================================================  =============================
 
@@ -33,12 +33,11 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import Intrinsics
+from ..geometry import Intrinsics, matrix_to_quat_xyzw
 from .base import Frame, Sequence
 
 log = logging.getLogger(__name__)
@@ -74,7 +73,8 @@ class BagWriter:
 
     def __init__(self, path: str | Path, intrinsics: Intrinsics, rate_hz: float = 30.0,
                  depth_scale: float = 0.001, with_depth: bool = True, with_color: bool = True,
-                 extra_info: dict | None = None):
+                 extra_info: dict | None = None, depth_intrinsics: Intrinsics | None = None,
+                 color_from_depth: np.ndarray | None = None):
         from rosbags.rosbag1 import Writer
 
         self.path = Path(path)
@@ -84,10 +84,15 @@ class BagWriter:
         self.with_depth = with_depth
         self.with_color = with_color
         self.extra_info = dict(extra_info or {})
+        # raw (unregistered) depth like a real camera: its own intrinsics and pose to colour
+        self.depth_intrinsics = depth_intrinsics or intrinsics
+        self.color_from_depth = np.eye(4) if color_from_depth is None else np.asarray(color_from_depth, np.float64)
         # sensors are numbered from 0 (playback needs contiguous indices): colour is sensor_1 beside depth
         self.color_prefix = COLOR_PREFIX if with_depth else "/device_0/sensor_0/Color_0"
         self.ts = _typestore()
         self._writer = Writer(self.path)
+        # chunks stay uncompressed: pyrealsense2 2.59 rejects rosbags' LZ4 chunks
+        # ("ROSLZ4_DATA_ERROR: malformed data") and crashes on its BZ2 chunks (tested)
         self._writer.open()
         self._conns: dict[str, object] = {}
         self._t0_ns: int | None = None
@@ -124,7 +129,6 @@ class BagWriter:
                      ("Advanced Mode", "NO"), ("Product Id", "0000"), ("Product Line", "D400")):
             self._keyvalue("/device_0/info", k, v)
         fps = max(1, int(round(self.rate_hz)))
-        k = self.intrinsics
         streams = []
         if self.with_depth:
             streams.append(("/device_0/sensor_0", DEPTH_PREFIX, "Stereo Module", "mono16"))
@@ -140,6 +144,7 @@ class BagWriter:
                           STATIC_NS)
             self._put(f"{prefix}/info", "realsense_msgs/msg/StreamInfo",
                       T["realsense_msgs/msg/StreamInfo"](fps=fps, encoding=enc, is_recommended=True), STATIC_NS)
+            k = self.depth_intrinsics if enc == "mono16" else self.intrinsics
             dist = list(k.dist) + [0.0] * (5 - len(k.dist)) if k.dist else [0.0] * 5
             ci = T["sensor_msgs/msg/CameraInfo"](
                 header=self._header(0, 0),
@@ -153,9 +158,13 @@ class BagWriter:
                 roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
             )
             self._put(f"{prefix}/info/camera_info", "sensor_msgs/msg/CameraInfo", ci, STATIC_NS)
+            # extrinsics from the reference (depth) stream to this stream, as librealsense reads them
+            # (checked with get_extrinsics_to): identity for depth, color_from_depth for colour
+            E = np.eye(4) if enc == "mono16" else self.color_from_depth
+            q = matrix_to_quat_xyzw(E[:3, :3])
             tf = T["geometry_msgs/msg/Transform"](
-                translation=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+                translation=T["geometry_msgs/msg/Vector3"](x=float(E[0, 3]), y=float(E[1, 3]), z=float(E[2, 3])),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
             self._put(f"{prefix}/tf/0", "geometry_msgs/msg/Transform", tf, STATIC_NS)
 
     # ---- frames -------------------------------------------------------------------------
@@ -164,6 +173,8 @@ class BagWriter:
         T = self.ts.types
         k = self.intrinsics
         t_ns = int(round(float(frame.timestamp) * 1e9))
+        if t_ns < 0:
+            raise InputError(self.path, f"frame {frame.index}: negative timestamp {frame.timestamp} (ROS time is unsigned)")
         if self._t0_ns is None:
             self._t0_ns = t_ns
         if self._last_ns is not None and t_ns <= self._last_ns:
@@ -184,14 +195,15 @@ class BagWriter:
             self._put(f"{self.color_prefix}/image/data", "sensor_msgs/msg/Image", msg, bag_ns)
             self._frame_meta(self.color_prefix, seq, t_ns, bag_ns)
         if self.with_depth:
+            kd = self.depth_intrinsics
             if frame.depth_m is None:
-                d16 = np.zeros((k.height, k.width), np.uint16)
+                d16 = np.zeros((kd.height, kd.width), np.uint16)
             else:
                 d16 = depth_m_to_u16(frame.depth_m, self.depth_scale)
-            if d16.shape != (k.height, k.width):
-                raise InputError(self.path, f"frame {frame.index}: depth {d16.shape[1]}x{d16.shape[0]} but intrinsics say {k.width}x{k.height}")
-            msg = T["sensor_msgs/msg/Image"](header=self._header(t_ns, seq, "Depth"), height=k.height, width=k.width,
-                                            encoding="mono16", is_bigendian=0, step=2 * k.width,
+            if d16.shape != (kd.height, kd.width):
+                raise InputError(self.path, f"frame {frame.index}: depth {d16.shape[1]}x{d16.shape[0]} but intrinsics say {kd.width}x{kd.height}")
+            msg = T["sensor_msgs/msg/Image"](header=self._header(t_ns, seq, "Depth"), height=kd.height, width=kd.width,
+                                            encoding="mono16", is_bigendian=0, step=2 * kd.width,
                                             data=np.ascontiguousarray(d16.astype("<u2")).reshape(-1).view(np.uint8))
             self._put(f"{DEPTH_PREFIX}/image/data", "sensor_msgs/msg/Image", msg, bag_ns)
             self._frame_meta(DEPTH_PREFIX, seq, t_ns, bag_ns)
@@ -323,6 +335,11 @@ class BagIndex:
                 du = read_one(sensor + "/option/Depth_Units/value")
                 if du is not None:
                     self.file_depth_scale = float(du.data)
+                elif sensor + "/property" in by_topic:  # file format version 2: KeyValue properties
+                    for conn, _t, raw in rd.messages(connections=[by_topic[sensor + "/property"]]):
+                        kv = ts.deserialize_ros1(raw, conn.msgtype)
+                        if kv.key == "Depth Units":
+                            self.file_depth_scale = float(kv.value)
                 elif self.ours:
                     self.file_depth_scale = float(self.ours.get("depth_scale", 0.001))
             if self.ours and "depth_scale" in self.ours:
@@ -428,24 +445,30 @@ class BagSequence(Sequence):
                      world_from_cam_gt=self._gt_per_frame[i], meta={"source_index": int(self._sel[i])})
 
     # ---- random access through the bag index (rosbags) -----------------------------------
-    def _load(self, index: int) -> Frame:
+    def _reader(self):
         from rosbags.rosbag1 import Reader
 
+        if getattr(self, "_rd", None) is None:
+            rd = Reader(self.path)
+            rd.open()
+            self._rd = rd
+            self._ts = _typestore()
+            want = {self.index.color.topic} | ({self.index.depth.topic} if self._has_depth else set())
+            self._rd_conns = [c for c in rd.connections if c.topic in want]
+        return self._rd
+
+    def _load(self, index: int) -> Frame:
         src = int(self._sel[index])
         t_bag = int(self.index.color_times_ns[src])
-        ts = _typestore()
         color = depth = None
-        conns = [self.index.color] + ([self.index.depth] if self._has_depth else [])
         try:
-            with Reader(self.path) as rd:
-                cs = [c for c in rd.connections if c.topic in {x.topic for x in conns}]
-                for conn, t, raw in rd.messages(connections=cs, start=t_bag, stop=t_bag + 1):
-                    msg = ts.deserialize_ros1(raw, conn.msgtype)
-                    arr = _image_to_array(msg, self.path)
-                    if conn.topic == self.index.color.topic:
-                        color = arr
-                    else:
-                        depth = arr
+            rd = self._reader()
+            for conn, t, raw in rd.messages(connections=self._rd_conns, start=t_bag, stop=t_bag + 1):
+                arr = _image_to_array(self._ts.deserialize_ros1(raw, conn.msgtype), self.path)
+                if conn.topic == self.index.color.topic:
+                    color = arr
+                else:
+                    depth = arr
         except InputError:
             raise
         except Exception as e:  # noqa: BLE001 - corrupt chunk
@@ -455,6 +478,18 @@ class BagSequence(Sequence):
         if self._has_depth and depth is None:
             depth = np.zeros(color.shape[:2], np.uint16)  # this frame has no depth at the same time
         return self._make_frame(index, color, depth)
+
+    def close(self) -> None:
+        rd = getattr(self, "_rd", None)
+        if rd is not None:
+            rd.close()
+            self._rd = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
     # ---- streaming through pyrealsense2 playback -----------------------------------------
     def __iter__(self):

@@ -66,25 +66,38 @@ def register_depth(depth_m: np.ndarray, K_depth: Intrinsics, K_color: Intrinsics
     """Reproject a depth map (metres) from the depth camera into the colour camera.
 
     Forward splatting to the nearest colour pixel with a z-buffer (the nearest surface wins);
-    pixels nothing lands on are 0. Returns (H_c, W_c) float32 metres.
+    pixels nothing lands on are 0. Returns (H_c, W_c) float32 metres. ~20 ms for 640x480.
     """
     v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u].astype(np.float64)
-    out = np.zeros((K_color.height, K_color.width), np.float32)
+    z = depth_m[v, u].astype(np.float32)
+    hc, wc = K_color.height, K_color.width
+    out = np.zeros(hc * wc, np.float32)
     if len(z) == 0:
-        return out
-    p = K_depth.backproject(np.stack([u, v], 1).astype(np.float64), z)
-    p = p @ color_from_depth[:3, :3].T + color_from_depth[:3, 3]
-    front = p[:, 2] > 1e-6
-    p = p[front]
-    uv = K_color.project(p)
-    uc = np.rint(uv[:, 0]).astype(np.int64)
-    vc = np.rint(uv[:, 1]).astype(np.int64)
-    ok = (uc >= 0) & (uc < K_color.width) & (vc >= 0) & (vc < K_color.height)
-    uc, vc, zc = uc[ok], vc[ok], p[ok, 2]
-    order = np.argsort(-zc, kind="stable")  # far first, so the nearest is written last and wins
-    out[vc[order], uc[order]] = zc[order].astype(np.float32)
-    return out
+        return out.reshape(hc, wc)
+    x = (u.astype(np.float32) - np.float32(K_depth.cx)) * np.float32(1.0 / K_depth.fx) * z
+    y = (v.astype(np.float32) - np.float32(K_depth.cy)) * np.float32(1.0 / K_depth.fy) * z
+    R = color_from_depth[:3, :3].astype(np.float32)
+    t = color_from_depth[:3, 3].astype(np.float32)
+    if np.allclose(R, np.eye(3), atol=0):
+        xc, yc, zc = x + t[0], y + t[1], z + t[2]
+    else:
+        xc = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+        yc = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+        zc = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+    front = zc > 1e-6
+    inv = np.float32(1.0) / np.where(front, zc, np.float32(1.0))
+    uc = np.rint(np.float32(K_color.fx) * xc * inv + np.float32(K_color.cx)).astype(np.int64)
+    vc = np.rint(np.float32(K_color.fy) * yc * inv + np.float32(K_color.cy)).astype(np.int64)
+    ok = front & (uc >= 0) & (uc < wc) & (vc >= 0) & (vc < hc)
+    lin = vc[ok] * wc + uc[ok]
+    zc = zc[ok]
+    out[lin] = zc  # one arbitrary winner per pixel ...
+    multi = np.bincount(lin, minlength=hc * wc)[lin] > 1
+    if np.any(multi):  # ... then the nearest where several land on one pixel
+        lm = lin[multi]
+        out[lm] = np.inf
+        np.minimum.at(out, lm, zc[multi])
+    return out.reshape(hc, wc)
 
 
 class SevenScenesSequence(Sequence):
@@ -148,7 +161,11 @@ class SevenScenesSequence(Sequence):
         self._depth_from_color = make_pose(t=[baseline, 0.0, 0.0])
         self._color_from_depth = make_pose(t=[-baseline, 0.0, 0.0])
         self.K_depth = K_depth
-        super().__init__(root, K_color, t_all[sel], ("color", "depth"))
+        self._have_depth = (root / f"frame-{self._ids[0]:06d}.depth.png").is_file()
+        if not self._have_depth:
+            self.sensor = "mono"
+            self.registered = False
+        super().__init__(root, K_color, t_all[sel], ("color", "depth") if self._have_depth else ("color",))
         self.depth_scale = float(reader.depth_scale) if reader is not None and reader.depth_scale else DEPTH_SCALE
         # ground truth: pose files (depth camera) -> colour camera when registering
         poses, have = [], []
@@ -177,6 +194,9 @@ class SevenScenesSequence(Sequence):
         k = self.intrinsics
         if color.shape[:2] != (k.height, k.width):
             raise InputError(self._color[index], f"image is {color.shape[1]}x{color.shape[0]}, expected {k.width}x{k.height}")
+        if not self._have_depth:
+            return Frame(index, float(self.timestamps[index]), k, color_u8=color, world_from_cam_gt=self._gt[index],
+                         meta={"source_index": int(self._source_index[index]), "frame_id": i})
         dpath = self.path / f"frame-{i:06d}.depth.png"
         d = read_image(dpath, "depth")
         if d.shape != (self.K_depth.height, self.K_depth.width):
@@ -215,9 +235,9 @@ def write_sevenscenes_folder(frames, out_dir: Path, intrinsics: Intrinsics, prog
         stem = out_dir / f"frame-{n:06d}"
         if not cv2.imwrite(str(stem) + ".color.png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
             raise OSError(f"could not write {stem}.color.png")
-        d = (depth_m_to_u16(f.depth_m, DEPTH_SCALE) if f.depth_m is not None
-             else np.zeros(img.shape[:2], np.uint16))
-        cv2.imwrite(str(stem) + ".depth.png", d, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        if f.depth_m is not None:  # monocular input: no depth files (the reader then says "mono")
+            cv2.imwrite(str(stem) + ".depth.png", depth_m_to_u16(f.depth_m, DEPTH_SCALE),
+                        [cv2.IMWRITE_PNG_COMPRESSION, 3])
         if f.world_from_cam_gt is not None:
             np.savetxt(str(stem) + ".pose.txt", np.asarray(f.world_from_cam_gt, dtype=np.float64), fmt="%.18e")
         times.append(t)

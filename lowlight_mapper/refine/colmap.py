@@ -102,6 +102,17 @@ def _project(intr: Intrinsics, cam_from_world: np.ndarray, X: np.ndarray) -> tup
     return uv, z
 
 
+def _batched_dlt(P: np.ndarray, uvn: np.ndarray) -> np.ndarray:
+    """Multi-view DLT for n tracks of L views each: P (n, L, 3, 4), uvn (n, L, 2) -> (n, 3) (NaN if at infinity)."""
+    A = np.concatenate([uvn[..., :1] * P[..., 2, :] - P[..., 0, :], uvn[..., 1:2] * P[..., 2, :] - P[..., 1, :]], 1)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = X[:, :3] / X[:, 3:4]
+    out[np.abs(X[:, 3]) < 1e-12] = np.nan
+    return out
+
+
 def initialise_points(
     intr: Intrinsics,
     kf_world_from_cam: np.ndarray,
@@ -111,70 +122,109 @@ def initialise_points(
     obs_depth_m: np.ndarray,
     cfg: RefineConfig,
 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], BuildStats]:
-    """3-D points of tracks: ``{track_id: (xyz, kept observation indices)}`` plus counts.
+    """3-D points of tracks: ``{track_id: (xyz, kept observation indices)}`` plus counts (vectorised).
 
-    Depth first (mean of back-projected depths of the observations that have one, RGB-D), else
-    DLT over all observations; observations beyond ``max_reproj_error_px`` are dropped (the worst
-    first, re-estimating) until every kept one fits or fewer than ``min_track_length`` remain.
+    A track with depth starts at the mean of its back-projected depths (RGB-D), the others at a
+    multi-view DLT. Observations beyond the reprojection threshold are dropped and the point
+    re-estimated (first pass at 3x the threshold, so one gross outlier does not condemn the rest);
+    a track keeps its point when ``min_track_length`` observations fit and, without depth, its
+    rays span ``min_tri_angle_deg``.
     """
     st = BuildStats()
+    K = len(kf_world_from_cam)
     cam_from_world = invert_pose(kf_world_from_cam)
-    order = np.argsort(obs_track, kind="stable")
-    tr_sorted = obs_track[order]
-    starts = np.r_[0, np.nonzero(np.diff(tr_sorted))[0] + 1]
-    ends = np.r_[starts[1:], len(order)]
-    st.tracks_in = len(starts)
-    # vectorised depth back-projection
-    valid_d = (obs_depth_m > cfg.depth_min_m) & (obs_depth_m < cfg.depth_max_m)
-    Xw_all = np.full((len(obs_kf), 3), np.nan)
+    M = len(obs_kf)
+    if M == 0:
+        return {}, st
+    # one observation per (track, keyframe): the first
+    _, first = np.unique(obs_track * (K + 1) + obs_kf, return_index=True)
+    sel = np.sort(first)
+    sel = sel[np.lexsort((obs_kf[sel], obs_track[sel]))]  # grouped by track, keyframes in order
+    tids, inv = np.unique(obs_track[sel], return_inverse=True)
+    T = len(tids)
+    st.tracks_in = T
+    n_obs = np.bincount(inv, minlength=T)
+    st.tracks_short = int((n_obs < cfg.min_track_length).sum())
+    okf = obs_kf[sel]
+    uv = obs_uv[sel]
+    dep = obs_depth_m[sel]
+    valid_d = (dep > cfg.depth_min_m) & (dep < cfg.depth_max_m)
+    Xw = np.full((len(sel), 3), np.nan)
     if np.any(valid_d):
-        pc = intr.backproject(obs_uv[valid_d], obs_depth_m[valid_d])
-        W = kf_world_from_cam[obs_kf[valid_d]]
-        Xw_all[valid_d] = np.einsum("nij,nj->ni", W[:, :3, :3], pc) + W[:, :3, 3]
+        pc = intr.backproject(uv[valid_d], dep[valid_d])
+        W = kf_world_from_cam[okf[valid_d]]
+        Xw[valid_d] = np.einsum("nij,nj->ni", W[:, :3, :3], pc) + W[:, :3, 3]
     Kinv = np.linalg.inv(intr.K)
-    uvn_all = obs_uv @ Kinv[:2, :2].T + Kinv[:2, 2]
-    centers = kf_world_from_cam[:, :3, 3]
+    uvn = uv @ Kinv[:2, :2].T + Kinv[:2, 2]
+    P_obs = cam_from_world[okf]
+    active = n_obs[inv] >= cfg.min_track_length
     thr2 = cfg.max_reproj_error_px ** 2
+    X = np.full((T, 3), np.nan)
+    has_d = np.zeros(T, bool)
+
+    def estimate():
+        nonlocal X, has_d
+        X = np.full((T, 3), np.nan)
+        w = active & valid_d
+        cnt = np.bincount(inv[w], minlength=T)
+        has_d = cnt > 0
+        sums = np.zeros((T, 3))
+        np.add.at(sums, inv[w], Xw[w])
+        X[has_d] = sums[has_d] / cnt[has_d, None]
+        n_act = np.bincount(inv[active], minlength=T)
+        need = ~has_d & (n_act >= cfg.min_track_length)
+        if np.any(need):
+            a_idx = np.nonzero(active & need[inv])[0]  # grouped by track (sel is sorted by track)
+            t_of = inv[a_idx]
+            starts = np.r_[0, np.nonzero(np.diff(t_of))[0] + 1]
+            lens = np.diff(np.r_[starts, len(a_idx)])
+            for L in np.unique(lens):
+                g = starts[lens == L]
+                idx = a_idx[g[:, None] + np.arange(L)]
+                X[t_of[g]] = _batched_dlt(P_obs[idx, :3, :], uvn[idx])
+        return n_act
+
+    for thr in (9.0 * thr2, 2.0 * thr2, thr2, thr2):
+        estimate()
+        uvp, z = _project(intr, P_obs, X[inv])
+        err2 = ((uvp - uv) ** 2).sum(1)
+        bad = active & ~((err2 <= thr) & (z > 1e-6))
+        if not bad.any():
+            break
+        active &= ~bad
+    n_act = estimate()
+    uvp, z = _project(intr, P_obs, X[inv])
+    err2 = ((uvp - uv) ** 2).sum(1)
+    active &= (err2 <= thr2) & (z > 1e-6)  # what still does not fit is left out of the track
+    n_act = np.bincount(inv[active], minlength=T)
+    ok = (n_act >= cfg.min_track_length) & np.all(np.isfinite(X), 1)
+    # triangulation angle of tracks without depth: rays of the first active observation vs the others
+    centers = kf_world_from_cam[:, :3, 3]
+    dl = ok & ~has_d
+    if np.any(dl):
+        a_idx = np.nonzero(active & dl[inv])[0]
+        t_of = inv[a_idx]
+        r = centers[okf[a_idx]] - X[t_of]
+        r /= np.linalg.norm(r, axis=1, keepdims=True) + 1e-12
+        first_of = np.full(T, -1)
+        first_of[t_of[::-1]] = a_idx[::-1]  # first active observation per track
+        pos = np.searchsorted(a_idx, first_of[t_of])
+        cosang = np.clip((r * r[pos]).sum(1), -1, 1)
+        min_cos = np.ones(T)
+        np.minimum.at(min_cos, t_of, cosang)
+        ok &= ~(dl & (np.degrees(np.arccos(min_cos)) < cfg.min_tri_angle_deg))
+    st.tracks_rejected = int(((n_obs >= cfg.min_track_length) & ~ok).sum())
+    st.tracks_from_depth = int((ok & has_d).sum())
+    st.tracks_triangulated = int((ok & ~has_d).sum())
     out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for s, e in zip(starts, ends):
-        idx = order[s:e]
-        # one observation per keyframe (a tracker should not repeat; keep the first)
-        _, first = np.unique(obs_kf[idx], return_index=True)
-        idx = idx[np.sort(first)]
-        if len(idx) < cfg.min_track_length:
-            st.tracks_short += 1
-            continue
-        from_depth = bool(np.any(valid_d[idx]))
-        X = None
-        while len(idx) >= cfg.min_track_length:
-            if from_depth and np.any(valid_d[idx]):
-                d_idx = idx[valid_d[idx]]
-                X = np.median(Xw_all[d_idx], axis=0) if len(d_idx) > 2 else Xw_all[d_idx].mean(0)
-            else:
-                from_depth = False
-                X = _dlt(cam_from_world[obs_kf[idx], :3, :], uvn_all[idx])
-            if not np.all(np.isfinite(X)):
-                X = None
-                break
-            uv, z = _project(intr, cam_from_world[obs_kf[idx]], np.broadcast_to(X, (len(idx), 3)))
-            err2 = ((uv - obs_uv[idx]) ** 2).sum(1)
-            err2[~(z > 1e-6)] = np.inf
-            worst = int(np.argmax(err2))
-            if err2[worst] <= thr2:
-                break
-            idx = np.delete(idx, worst)
-            X = None
-        if X is None or len(idx) < cfg.min_track_length:
-            st.tracks_rejected += 1
-            continue
-        if not from_depth and _max_angle_deg(centers[obs_kf[idx]], X) < cfg.min_tri_angle_deg:
-            st.tracks_rejected += 1
-            continue
-        if from_depth:
-            st.tracks_from_depth += 1
-        else:
-            st.tracks_triangulated += 1
-        out[int(tr_sorted[s])] = (X, idx)
+    keep = active & ok[inv]
+    k_idx = np.nonzero(keep)[0]
+    t_of = inv[k_idx]
+    starts = np.r_[0, np.nonzero(np.diff(t_of))[0] + 1] if len(k_idx) else np.zeros(0, int)
+    ends = np.r_[starts[1:], len(k_idx)] if len(k_idx) else np.zeros(0, int)
+    for s_, e_ in zip(starts, ends):
+        t = t_of[s_]
+        out[int(tids[t])] = (X[t].copy(), sel[k_idx[s_:e_]])
     return out, st
 
 
@@ -201,6 +251,7 @@ def build_reconstruction(
     cfg: RefineConfig,
     image_names: list[str] | None = None,
     baseline_m: float | None = None,
+    obs_depth_residual: np.ndarray | None = None,
 ):
     """``(reconstruction, obs_point2d_idx (M,), BuildStats)``; see the module docstring.
 
@@ -210,6 +261,8 @@ def build_reconstruction(
     camera 2, ``baseline_m`` to the right) that observes each point with depth at
     ``u - fx * baseline / depth``. Bundle adjustment then keeps the metric scale of the depths.
     Use :func:`export_model` to get the model without the virtual images.
+    ``obs_depth_residual`` (M,) bool: which depths become virtual observations (default: every
+    valid depth); the others only seed the point (e.g. depths interpolated from the model).
     """
     import pycolmap
 
@@ -222,6 +275,8 @@ def build_reconstruction(
     start = np.r_[0, np.cumsum(counts)[:-1]]
     p2d[order] = np.arange(len(order)) - np.repeat(start, counts)
     valid_d = (obs_depth_m > cfg.depth_min_m) & (obs_depth_m < cfg.depth_max_m)
+    if obs_depth_residual is not None:
+        valid_d &= np.asarray(obs_depth_residual, bool)
     if baseline_m:
         rec.add_camera(cam)
         vcam = make_camera(intr)
@@ -257,13 +312,25 @@ def build_reconstruction(
         rec.add_image(vimg)
         rec.register_frame(k + 1)
     points, st = initialise_points(intr, kf_world_from_cam, obs_kf, obs_track, obs_uv, obs_depth_m, cfg)
+    rec_elements.pop(id(rec), None)
+    el_pid, el_img, el_p2d, el_uv = [], [], [], []
     for tid, (X, idx) in points.items():
         track = pycolmap.Track()
-        for m in idx:
-            track.add_element(int(obs_kf[m]) + 1, int(p2d[m]))
-            if baseline_m and valid_d[m]:
-                track.add_element(K + int(obs_kf[m]) + 1, int(p2d[m]))
-        rec.add_point3D(X, track)
+        els = [(int(obs_kf[m]) + 1, int(p2d[m]), obs_uv[m]) for m in idx]
+        if baseline_m:
+            els += [(K + int(obs_kf[m]) + 1, int(p2d[m]), obs_uv[m] - [intr.fx * baseline_m / obs_depth_m[m], 0.0])
+                    for m in idx if valid_d[m]]
+        for iid, j, _ in els:
+            track.add_element(iid, j)
+        pid = rec.add_point3D(X, track)
+        for iid, j, uvm in els:
+            el_pid.append(pid)
+            el_img.append(iid)
+            el_p2d.append(j)
+            el_uv.append(uvm)
+    # element index for vectorised outlier filtering (see filter_observations)
+    rec_elements[id(rec)] = {"pid": np.array(el_pid, np.int64), "image": np.array(el_img, np.int64),
+                             "p2d": np.array(el_p2d, np.int64), "uv": np.array(el_uv, np.float64).reshape(-1, 2)}
     st.points = rec.num_points3D()
     st.observations = int(rec.compute_num_observations())
     log.info("reconstruction: %d keyframes, %d of %d tracks as points (%d from depth, %d triangulated), %d observations",
@@ -316,26 +383,54 @@ def mean_reprojection_error(rec) -> float:
     return float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
 
 
+#: per reconstruction (by id): arrays of its track elements, for vectorised outlier filtering
+rec_elements: dict[int, dict] = {}
+
+
+def forget(rec) -> None:
+    """Release the element index of a reconstruction that is no longer bundle-adjusted."""
+    rec_elements.pop(id(rec), None)
+
+
+def _image_cam_from_world(rec, image_ids: np.ndarray) -> np.ndarray:
+    out = np.tile(np.eye(4), (len(image_ids), 1, 1))
+    for n, iid in enumerate(image_ids):
+        out[n, :3, :4] = rec.image(int(iid)).cam_from_world().matrix()
+    return out
+
+
 def filter_observations(rec, max_error_px: float) -> int:
-    """Drop observations whose reprojection error exceeds ``max_error_px`` (and points left with < 2)."""
+    """Drop observations whose reprojection error exceeds ``max_error_px`` (points left with < 2 go too)."""
+    E = rec_elements.get(id(rec))
+    if E is None or len(E["pid"]) == 0:
+        return 0
+    cam = rec.camera(CAMERA_ID)
+    intr = Intrinsics(cam.width, cam.height, *[float(v) for v in cam.params[:4]])
+    imgs, inv_img = np.unique(E["image"], return_inverse=True)
+    cfw = _image_cam_from_world(rec, imgs)
+    pids, inv_pid = np.unique(E["pid"], return_inverse=True)
+    if len(pids) != rec.num_points3D():  # not the reconstruction the index was made for
+        log.debug("element index does not match the reconstruction; outlier filtering skipped")
+        return 0
+    xyz = np.array([rec.point3D(int(p)).xyz for p in pids]).reshape(-1, 3)
+    uv, z = _project(intr, cfw[inv_img], xyz[inv_pid])
+    err = np.linalg.norm(uv - E["uv"], axis=1)
+    bad = ~((err <= max_error_px) & (z > 1e-6))
+    if not bad.any():
+        return 0
     removed = 0
-    for pid in list(rec.point3D_ids()):
-        p = rec.point3D(pid)
-        bad = []
-        for el in p.track.elements:
-            img = rec.image(el.image_id)
-            uv = img.project_point(p.xyz)
-            if uv is None or np.linalg.norm(np.asarray(uv) - img.points2D[el.point2D_idx].xy) > max_error_px:
-                bad.append((el.image_id, el.point2D_idx))
-        if not bad:
+    for n in np.nonzero(bad)[0]:
+        pid = int(E["pid"][n])
+        if not rec.exists_point3D(pid):
             continue
-        if len(p.track.elements) - len(bad) < 2:
-            rec.delete_point3D(pid)
-            removed += len(bad)
-        else:
-            for iid, idx in bad:
-                rec.delete_observation(iid, idx)
-            removed += len(bad)
+        iid, j = int(E["image"][n]), int(E["p2d"][n])
+        if rec.image(iid).points2D[j].has_point3D():
+            rec.delete_observation(iid, j)
+            removed += 1
+    keep = ~bad
+    alive = np.array([rec.exists_point3D(int(p)) for p in pids])
+    keep &= alive[inv_pid]
+    rec_elements[id(rec)] = {k: v[keep] for k, v in E.items()}
     return removed
 
 

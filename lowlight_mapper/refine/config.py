@@ -18,11 +18,11 @@ class RefineConfig:
     depth_min_m: float = 0.1  # RGB-D: depths outside [min, max] are not used to initialise points
     depth_max_m: float = 8.0
     loss: str = "cauchy"  # robust loss of bundle adjustment: trivial | soft_l1 | cauchy | huber
-    loss_scale_px: float = 1.0  # where the robust loss starts to bend, pixels
+    loss_scale_px: float = 2.0  # where the robust loss starts to bend, pixels
     rgbd_scale: str = "depth"  # RGB-D metric scale from: depth (virtual stereo residuals) | priors (VO positions) | both
     depth_sigma_rel: float = 0.01  # RGB-D: relative depth noise; weighs depth against reprojection (depth mode)
     prior_position_sigma_m: float = 0.05  # RGB-D: VO position prior std (priors mode; keeps metric scale)
-    refine_intrinsics: bool = False  # also refine fx, fy (never the principal point)
+    refine_intrinsics: bool = True  # also refine fx, fy (never the principal point): assumed intrinsics are often off
     max_iterations: int = 100  # Ceres iterations per bundle adjustment
     ba_rounds: int = 2  # BA, drop outlier observations, BA again
     threads: int = -1  # Ceres threads (-1: all)

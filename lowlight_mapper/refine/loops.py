@@ -208,20 +208,35 @@ def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: Re
 # --------------------------------------------------------------------------------------------
 
 
+def _sim3_inv(S: np.ndarray) -> np.ndarray:
+    """Inverse of similarity matrices (..., 4, 4) ``[sR t; 0 1]``."""
+    A = S[..., :3, :3]
+    s2 = np.einsum("...ij,...ij->...", A, A) / 3.0  # s^2 (rows of sR have norm s)
+    out = np.zeros_like(S)
+    Ai = np.swapaxes(A, -1, -2) / s2[..., None, None]
+    out[..., :3, :3] = Ai
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Ai, S[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def optimise_pose_graph(
     kf_world_from_cam: np.ndarray,
     odometry: list[tuple[int, int, np.ndarray]],
     loops: list[tuple[int, int, np.ndarray]],
     sigma_rot_deg: float = 0.5,
     sigma_trans_m: float = 0.02,
-    loop_sigma_scale: float = 1.0,
+    sigma_log_scale: float = 0.01,
+    sim3: bool = False,
     fixed: int = 0,
 ) -> np.ndarray:
-    """SE(3) pose-graph optimisation; edges ``(i, j, i_from_j)``; returns the new (K, 4, 4) poses.
+    """SE(3) (or, monocular, Sim(3)) pose-graph optimisation; edges ``(i, j, i_from_j)``; new (K, 4, 4) poses.
 
-    Poses are ``T_k = T0_k @ exp(x_k)``; residual of an edge: ``log(Z^-1 T_i^-1 T_j)`` weighted by
-    the sigmas; loop edges go through a soft-L1 loss so one wrong loop cannot bend the walk. Node
-    ``fixed`` stays where it is (the gauge).
+    Nodes are ``S_k = S0_k @ Exp(x_k)``; residual of an edge: ``Log(Z^-1 S_i^-1 S_j)`` (rotation
+    vector, translation, and with ``sim3`` the log of the scale) divided by the sigmas. Loop
+    edges go through a soft-L1 loss so one wrong loop cannot bend the walk. Node ``fixed`` is the
+    gauge. With ``sim3`` a loop edge's matrix may carry a scale (``s R`` block): the scale drift
+    between its ends; the returned poses are rigid (the node scales only moved the positions).
     """
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
@@ -229,49 +244,71 @@ def optimise_pose_graph(
 
     T0 = np.asarray(kf_world_from_cam, np.float64)
     K = len(T0)
-    edges = [(i, j, Z, 1.0) for i, j, Z in odometry] + [(i, j, Z, loop_sigma_scale) for i, j, Z in loops]
     if not loops:
         return T0.copy()
+    edges = list(odometry) + list(loops)
     E = len(edges)
+    n_odo = len(odometry)
     ei = np.array([e[0] for e in edges])
     ej = np.array([e[1] for e in edges])
-    Zinv = invert_pose(np.stack([e[2] for e in edges]))
-    wr = 1.0 / (np.radians(sigma_rot_deg) * np.array([e[3] for e in edges]))
-    wt = 1.0 / (sigma_trans_m * np.array([e[3] for e in edges]))
+    Zinv = _sim3_inv(np.stack([e[2] for e in edges]))
+    wr = 1.0 / np.radians(sigma_rot_deg)
+    wt = 1.0 / sigma_trans_m
+    ws = 1.0 / sigma_log_scale
+    dof = 7 if sim3 else 6
     free = np.array([k for k in range(K) if k != fixed])
     col = -np.ones(K, np.int64)
     col[free] = np.arange(len(free))
 
-    def poses(x):
-        X = np.zeros((K, 6))
-        X[free] = x.reshape(-1, 6)
+    def nodes(x):
+        X = np.zeros((K, dof))
+        X[free] = x.reshape(-1, dof)
         D = np.tile(np.eye(4), (K, 1, 1))
-        D[:, :3, :3] = Rotation.from_rotvec(X[:, :3]).as_matrix()
-        D[:, :3, 3] = X[:, 3:]
+        sc = np.exp(X[:, 6]) if sim3 else np.ones(K)
+        D[:, :3, :3] = Rotation.from_rotvec(X[:, :3]).as_matrix() * sc[:, None, None]
+        D[:, :3, 3] = X[:, 3:6]
         return T0 @ D
 
     def resid(x):
-        T = poses(x)
-        Rel = Zinv @ invert_pose(T[ei]) @ T[ej]
-        r_rot = Rotation.from_matrix(Rel[:, :3, :3]).as_rotvec() * wr[:, None]
-        r_t = Rel[:, :3, 3] * wt[:, None]
-        return np.concatenate([r_rot, r_t], 1).ravel()
+        S = nodes(x)
+        Rel = Zinv @ _sim3_inv(S[ei]) @ S[ej]
+        A = Rel[:, :3, :3]
+        s = np.cbrt(np.linalg.det(A))
+        r = [Rotation.from_matrix(A / s[:, None, None]).as_rotvec() * wr, Rel[:, :3, 3] * wt]
+        if sim3:
+            r.append((np.log(s) * ws)[:, None])
+        return np.concatenate(r, 1).ravel()
 
-    S = lil_matrix((6 * E, 6 * len(free)), dtype=np.int8)
+    S_ = lil_matrix((dof * E, dof * len(free)), dtype=np.int8)
     for e in range(E):
         for node in (ei[e], ej[e]):
             c = col[node]
             if c >= 0:
-                S[6 * e:6 * e + 6, 6 * c:6 * c + 6] = 1
-    n_odo = len(odometry)
-    r0 = resid(np.zeros(6 * len(free)))
-    loss = "soft_l1"
-    sol = least_squares(resid, np.zeros(6 * len(free)), jac_sparsity=S.tocsr(), method="trf", loss=loss, f_scale=3.0,
-                        x_scale="jac", max_nfev=50)
-    r1 = sol.fun
-    log.info("pose graph: %d keyframes, %d odometry + %d loop edges, cost %.1f -> %.1f", K, n_odo, len(loops),
-             0.5 * float((r0 ** 2).sum()), 0.5 * float((r1 ** 2).sum()))
-    return poses(sol.x)
+                S_[dof * e:dof * e + dof, dof * c:dof * c + dof] = 1
+    x0 = np.zeros(dof * len(free))
+    r0 = resid(x0)
+    sol = least_squares(resid, x0, jac_sparsity=S_.tocsr(), method="trf", loss="soft_l1", f_scale=3.0,
+                        x_scale="jac", max_nfev=100)
+    log.info("pose graph (%s): %d keyframes, %d odometry + %d loop edges, cost %.1f -> %.1f",
+             "Sim3" if sim3 else "SE3", K, n_odo, len(loops), 0.5 * float((r0 ** 2).sum()),
+             0.5 * float((sol.fun ** 2).sum()))
+    S = nodes(sol.x)
+    out = np.array(S, copy=True)
+    sc = np.cbrt(np.linalg.det(S[:, :3, :3]))
+    out[:, :3, :3] = S[:, :3, :3] / sc[:, None, None]
+    return out
+
+
+def loop_scale(lp: "Loop", intr: Intrinsics, depth_at) -> float:
+    """Monocular: scale of keyframe b's map in units of a's, from the loop points' depths in both."""
+    Xa = intr.backproject(lp.uv_a, lp.depth_a)
+    b_from_a = invert_pose(lp.a_from_b)
+    zb_a = (Xa @ b_from_a[:3, :3].T + b_from_a[:3, 3])[:, 2]
+    zb_b = depth_at(lp.kf_b, lp.uv_b)
+    ok = (zb_b > 0) & (zb_a > 0)
+    if ok.sum() < 5:
+        return 1.0
+    return float(np.median(zb_a[ok] / zb_b[ok]))
 
 
 def odometry_edges(kf_world_from_cam: np.ndarray, kf_segment: np.ndarray) -> list[tuple[int, int, np.ndarray]]:

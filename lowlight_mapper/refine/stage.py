@@ -29,10 +29,10 @@ import numpy as np
 
 from ..errors import StageError
 from ..geometry import Trajectory, invert_pose
-from .colmap import (build_reconstruction, bundle_adjust, export_model, keyframe_poses, mean_reprojection_error,
+from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, keyframe_poses, mean_reprojection_error,
                      virtual_baseline_m)
 from .config import RefineConfig
-from .loops import SparseDepth, detect_loops, loop_edges_consistent, odometry_edges, optimise_pose_graph
+from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
@@ -70,28 +70,32 @@ class _Model:
     def run(self, kf_poses: np.ndarray, loops=(), priors: np.ndarray | None = None):
         d = self.data
         obs_kf, obs_track, obs_uv, obs_depth = d.obs_kf, d.obs_track, d.obs_uv, d.obs_depth_m
+        residual = None
         if loops:
             nxt = int(obs_track.max()) + 1 if len(obs_track) else 0
-            ek, et, eu, ed = [obs_kf], [obs_track], [obs_uv], [obs_depth]
+            ek, et, eu, ed, er = [obs_kf], [obs_track], [obs_uv], [obs_depth], [np.ones(len(obs_kf), bool)]
             for lp in loops:
                 n = len(lp.uv_a)
                 ids = np.arange(nxt, nxt + n)
                 nxt += n
-                # depth only where the recording measured it (RGB-D); model-interpolated depth seeds nothing
-                da = lp.depth_a if self.rgbd and lp.depth_is_measured else np.zeros(n)
+                # the loop point starts at its depth in keyframe a; only a measured depth becomes a residual
                 ek += [np.full(n, lp.kf_a), np.full(n, lp.kf_b)]
                 et += [ids, ids]
                 eu += [lp.uv_a, lp.uv_b]
-                ed += [da, np.zeros(n)]
+                ed += [lp.depth_a, np.zeros(n)]
+                er += [np.full(n, bool(lp.depth_is_measured)), np.zeros(n, bool)]
             obs_kf, obs_track, obs_uv, obs_depth = (np.concatenate(ek), np.concatenate(et), np.concatenate(eu),
                                                     np.concatenate(ed))
+            residual = np.concatenate(er)
         rec, _, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, obs_kf, obs_track, obs_uv, obs_depth,
-                                          self.cfg, image_names=_image_names(d), baseline_m=self.baseline)
+                                          self.cfg, image_names=_image_names(d), baseline_m=self.baseline,
+                                          obs_depth_residual=residual)
         pri = None
         if self.use_priors:
             src = kf_poses if priors is None else priors
             pri = {k + 1: src[k, :3, 3] for k in range(d.num_keyframes)}
         ba = bundle_adjust(rec, self.cfg, pri)
+        forget(rec)
         return rec, st, ba
 
 
@@ -214,19 +218,26 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             measured = depth_loader is not None
             for lp in found:
                 lp.depth_is_measured = measured
-            seen = {(lp.kf_a, lp.kf_b) for lp in loops_all}
-            found = [lp for lp in loop_edges_consistent(found, kf_poses) if (lp.kf_a, lp.kf_b) not in seen]
+            found = loop_edges_consistent(found, kf_poses)
+            fresh = {(lp.kf_a, lp.kf_b) for lp in found}
+            found += [lp for lp in loops_all if (lp.kf_a, lp.kf_b) not in fresh]  # segment links found earlier
             timings["loop_detect_s"] = round(time.perf_counter() - t, 3)
             if found:
                 t = time.perf_counter()
-                edges = [(lp.kf_a, lp.kf_b, lp.a_from_b) for lp in found]
-                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges)
-                rec, st, ba2 = model.run(kf_pgo, loops_all + found)
+                mono = data.mode == "mono"
+                edges = []
+                for lp in found:
+                    Z = lp.a_from_b.copy()
+                    if mono:  # the scale drift between the loop's ends
+                        Z[:3, :3] *= loop_scale(lp, data.intrinsics, depth_at)
+                    edges.append((lp.kf_a, lp.kf_b, Z))
+                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges, sim3=mono)
+                rec, st, ba2 = model.run(kf_pgo, found)
                 kf_poses = keyframe_poses(rec, K, kf_pgo)
                 ba["loop_ba"] = ba2
                 ba["reproj_after_px"] = ba2["reproj_after_px"]
                 timings["loop_ba_s"] = round(time.perf_counter() - t, 3)
-            loops_all += found
+            loops_all = found
         stats["loops_found"] = len(loops_all)
     model_out = export_model(rec, K)
     stats.update({"points": int(model_out.num_points3D()), "observations": int(model_out.compute_num_observations()),

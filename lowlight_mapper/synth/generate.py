@@ -63,7 +63,7 @@ def render_frames(renderer: Renderer, timestamps: np.ndarray, poses: np.ndarray,
 def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = "bag", width: int = 640,
              height: int = 480, moved_wall_offset_m: float = 0.0, site: SiteConfig | None = None,
              path: PathConfig | None = None, camera: CameraModel | None = None, depth_noise: DepthNoise | None = None,
-             overwrite: bool = False, workers: int | None = None) -> Path:
+             overwrite: bool = False, workers: int | None = None, shadow_size: int = 512) -> Path:
     """Render a recording of the synthetic site and write it with its ground truth.
 
     Writes ``out_path`` (``.bag`` for ``fmt="bag"``, a folder for ``tum``) via
@@ -81,6 +81,7 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
         moved_wall_offset_m: the "second visit": one east-bay wall moved along +y.
         site, path, camera, depth_noise: full parameter sets (defaults otherwise).
         workers: frames rendered at once (default: CPU threads, at most 4).
+        shadow_size: texels per side of each lamp's shadow cube map (0 = no shadows).
 
     Returns:
         The path written.
@@ -104,7 +105,7 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
     pcfg = path or PathConfig()
     K = d435_intrinsics(width, height)
     t0 = time.perf_counter()
-    renderer = Renderer(s, K, camera, depth_noise)
+    renderer = Renderer(s, K, camera, depth_noise, shadows=shadow_size > 0, shadow_size=max(shadow_size, 16))
     ts, poses, speed = robot_poses(s.loop_xy, frames, pcfg, seed=seed)
     log.info("site seed %d: %d triangles, %d lamps; path %.1f m at %.2f m/s; setup %.1f s", seed,
              len(s.triangles), len(s.lamps), speed * frames / pcfg.rate_hz, speed, time.perf_counter() - t0)

@@ -27,7 +27,7 @@ class PathConfig:
     pitch_sway_deg: float = 1.5
     roll_sway_deg: float = 0.8
     bob_m: float = 0.008  # vertical bob amplitude
-    start_fraction: float = 0.0  # where on the loop the recording starts (0-1)
+    start_fraction: float = 0.85  # where on the loop the recording starts (0-1; 0.85: in the lit bay)
 
 
 class LoopPath:

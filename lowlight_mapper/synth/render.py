@@ -74,7 +74,8 @@ class Renderer:
     """Renders colour and depth of a :class:`~.site.Site` from ``world_from_cam`` poses."""
 
     def __init__(self, site: Site, intrinsics: Intrinsics | None = None, camera: CameraModel | None = None,
-                 depth_noise: DepthNoise | None = None, atlas: TextureAtlas | None = None):
+                 depth_noise: DepthNoise | None = None, atlas: TextureAtlas | None = None, shadows: bool = True,
+                 shadow_size: int = 512):
         import open3d as o3d
 
         self.site = site
@@ -103,6 +104,52 @@ class Renderer:
 
         self._falloff = falloff_map(k.height, k.width, self.camera.sensor, k.fx).reshape(-1)
         self._lamps = site.lamps
+        self.shadow_size = int(shadow_size)
+        self._shadow = [self._shadow_cube(lp.position) for lp in site.lamps] if shadows else None
+
+    def _shadow_cube(self, position) -> np.ndarray:
+        """(6 * S * S,) float32 distance from the lamp to the first surface, per cube-map texel.
+
+        Faces in order +x -x +y -y +z -z; on the face of major axis a the texel coordinates are the
+        other two components (b, c) = (y, z) for x, (x, z) for y, (x, y) for z, divided by |major|.
+        """
+        import open3d as o3d
+
+        S = self.shadow_size
+        g = (np.arange(S, dtype=np.float32) + 0.5) / S * 2 - 1
+        vv, uu = np.meshgrid(g, g, indexing="ij")
+        one = np.ones_like(uu)
+        dirs = []
+        for a in range(3):
+            for sgn in (1.0, -1.0):
+                d = np.zeros((S, S, 3), np.float32)
+                b, c = {0: (1, 2), 1: (0, 2), 2: (0, 1)}[a]
+                d[..., a], d[..., b], d[..., c] = sgn * one, uu, vv
+                dirs.append(d.reshape(-1, 3))
+        d = np.concatenate(dirs)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        rays = np.concatenate([np.broadcast_to(np.asarray(position, np.float32), d.shape), d], axis=1)
+        t = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))["t_hit"].numpy()
+        return np.where(np.isfinite(t), t, np.float32(1e4)).astype(np.float32)
+
+    def _unshadowed(self, k: int, Lx, Ly, Lz, dist) -> np.ndarray:
+        """(P,) bool: the point at offset (Lx, Ly, Lz) = lamp - p sees lamp ``k``."""
+        S = self.shadow_size
+        ax, ay, az = np.abs(Lx), np.abs(Ly), np.abs(Lz)
+        isx = (ax >= ay) & (ax >= az)
+        isy = ~isx & (ay >= az)
+        isz = ~isx & ~isy
+        major = np.where(isx, ax, np.where(isy, ay, az))
+        # direction from the lamp to the point is -L
+        b = -np.where(isx, Ly, Lx)
+        c = -np.where(isz, Ly, Lz)
+        neg = np.where(isx, Lx > 0, np.where(isy, Ly > 0, Lz > 0))
+        face = np.where(isx, 0, np.where(isy, 2, 4)) + neg
+        inv = np.float32(0.5 * S) / np.maximum(major, np.float32(1e-6))
+        iu = np.clip(((b * inv) + np.float32(0.5 * S)).astype(np.int64), 0, S - 1)
+        iv = np.clip(((c * inv) + np.float32(0.5 * S)).astype(np.int64), 0, S - 1)
+        occ = np.take(self._shadow[k], (face * S + iv) * S + iu)
+        return dist <= occ * np.float32(1.02) + np.float32(0.04)
 
     # ------------------------------------------------------------------------------------------
     def cast(self, world_from_cam: np.ndarray):
@@ -126,6 +173,14 @@ class Renderer:
         z = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
         return z.reshape(self.K.height, self.K.width)
 
+    def hit_parts(self, world_from_cam: np.ndarray) -> np.ndarray:
+        """(H, W) int index into ``site.part_names`` of the surface each pixel sees (-1 = nothing)."""
+        t, pid, _ = self.cast(world_from_cam)
+        hit = np.isfinite(t)
+        part = np.full(t.shape, -1, np.int64)
+        part[hit] = self.site.tri_part[self._tri_index[pid[hit].astype(np.int64)]]
+        return part.reshape(self.K.height, self.K.width)
+
     def radiance(self, world_from_cam: np.ndarray, time_s: float = 0.0):
         """Linear scene radiance (P, 3), exact depth (P,) (0 = no hit), hit mask (P,), cos of incidence (P,)."""
         t, pid, d = self.cast(world_from_cam)
@@ -148,7 +203,7 @@ class Renderer:
         albedo = self.atlas.sample(G[11].astype(np.int64), um, vm, foot)  # (P, 3)
         E = np.full((3, z.size), self.site.config.ambient, np.float32)
         fl = self.site.config.flicker
-        for lamp in self._lamps:
+        for k, lamp in enumerate(self._lamps):
             lx, ly, lz = (np.float32(c) for c in lamp.position)
             Lx, Ly, Lz = lx - px, ly - py, lz - pz
             d2 = Lx * Lx + Ly * Ly + Lz * Lz
@@ -162,6 +217,8 @@ class Renderer:
                 w *= sp * sp
             win = np.clip(1.0 - (d2 * np.float32(1.0 / lamp.range_m**2)) ** 2, 0.0, 1.0)
             w *= win * win / d2
+            if self._shadow is not None:
+                w *= self._unshadowed(k, Lx, Ly, Lz, d2 * inv)
             g = 1.0 + fl * np.sin(2 * np.pi * 100.0 * time_s + lamp.flicker_phase) if fl else 1.0
             for c in range(3):
                 E[c] += w * np.float32(lamp.intensity[c] * g)
@@ -204,10 +261,10 @@ class Renderer:
         sigma = np.float32(dn.k_per_m) * z * z
         lo = rng.standard_normal((max(h // 8, 1), max(w // 8, 1))).astype(np.float32)
         corr = cv2.resize(lo, (w, h), interpolation=cv2.INTER_CUBIC)
+        corr *= np.float32(1.0) / max(float(corr.std()), 1e-6)  # unit variance after interpolation
         white = rng.standard_normal((h, w), dtype=np.float32)
         a, b = np.sqrt(dn.correlated_fraction), np.sqrt(1 - dn.correlated_fraction)
-        # cubic upsampling of unit-variance noise lowers its std; renormalise (empirical 1/0.6)
-        out = z + sigma * (a * corr * np.float32(1 / 0.62) + b * white)
+        out = z + sigma * (np.float32(a) * corr + np.float32(b) * white)
         bad = (z < dn.min_depth_m) | (z > dn.max_depth_m) | (cos_incidence < np.cos(np.radians(dn.grazing_deg)))
         # depth edges: compare with left and upper neighbours
         jump = np.zeros_like(bad)

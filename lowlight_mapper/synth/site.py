@@ -55,7 +55,7 @@ class SiteConfig:
     partition_x: float = 9.0  # x of the partition between the lit (west) and dark (east) bay
     lamps: int = 3  # work lamps in the lit bay (1-6); the dark bay gets one weak far lamp when >= 3
     lamp_power: float = 1.0  # multiplier on every lamp's intensity
-    ambient: float = 0.006  # uniform ambient irradiance (linear units; dark zones live on this)
+    ambient: float = 0.02  # uniform ambient irradiance (linear units; dark zones live on this)
     flicker: float = 0.0  # relative amplitude of 100 Hz lamp flicker sampled at frame times (0-0.5)
     clutter: int = 24  # number of clutter items (boxes, drums, bags...)
     moved_wall_offset_m: float = 0.0  # shift of the east-bay free-standing wall along +y (second visit)
@@ -308,17 +308,27 @@ def _seg_dist(p: np.ndarray, poly: np.ndarray) -> float:
     return float(np.sqrt((d**2).sum(1)).min())
 
 
+DOOR_Y = (4.8, 6.6)  # y of the partition's south and north door centres
+DOOR_HALF_WIDTH = 0.6
+
+
 def loop_waypoints(cfg: SiteConfig) -> np.ndarray:
-    """Waypoints (K, 2) of the closed robot loop through both partition doors (counter-clockwise)."""
+    """Waypoints (K, 2) of the closed robot loop (counter-clockwise): a stadium through both doors.
+
+    East through the south door, a 0.9 m radius turn in the dark bay, west through the north door,
+    a turn in the lit bay: about 7.7 m per lap.
+    """
     px = cfg.partition_x
-    ys, yn = 4.6, 6.8  # south and north door centres
-    w, e = px - 1.5, px + 1.5
-    return np.array([
-        [w + 0.2, ys], [px, ys], [e - 0.2, ys],  # through the south door, heading east
-        [e + 0.45, ys + 0.5], [e + 0.55, (ys + yn) / 2], [e + 0.45, yn - 0.5],  # turn north in the dark bay
-        [e - 0.2, yn], [px, yn], [w + 0.2, yn],  # back west through the north door
-        [w - 0.45, yn - 0.5], [w - 0.55, (ys + yn) / 2], [w - 0.45, ys + 0.5],  # turn south in the lit bay
-    ])
+    ys, yn = DOOR_Y
+    r = (yn - ys) / 2
+    ym = (ys + yn) / 2
+    half = 0.5  # half length of the straights
+    pts = [[px - half + 0.25 * k, ys] for k in range(5)]
+    a = np.linspace(-np.pi / 2, np.pi / 2, 9)[1:-1]
+    pts += [[px + half + r * np.cos(t), ym + r * np.sin(t)] for t in a]
+    pts += [[px + half - 0.25 * k, yn] for k in range(5)]
+    pts += [[px - half - r * np.cos(t), ym - r * np.sin(t)] for t in a]
+    return np.asarray(pts, np.float64)
 
 
 def make_site(seed: int = 0, moved_wall_offset_m: float = 0.0, config: SiteConfig | None = None, **changes) -> Site:
@@ -354,8 +364,8 @@ def make_site(seed: int = 0, moved_wall_offset_m: float = 0.0, config: SiteConfi
             [(y, y + 1.4, 0.9, 2.2) for y in np.arange(2.0, W - 2.0, 3.2)])
 
     # partition between the bays, with the two doors the loop uses; east face spray-marked
-    ys, yn = 4.6, 6.8
-    dw = 0.7  # half door width
+    ys, yn = DOOR_Y
+    dw = DOOR_HALF_WIDTH
     _wall_y(b, 0.0, W, px - 0.1, px + 0.1, H, "blockwork", "partition",
             [(ys - dw, ys + dw, 0.0, 2.3), (yn - dw, yn + dw, 0.0, 2.3)], inner_mats={"X": "marked_concrete"})
 

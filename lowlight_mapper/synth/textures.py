@@ -69,16 +69,17 @@ def _smooth_lines(coord: np.ndarray, period: float, width: float) -> np.ndarray:
 
 def _dots(n: int, rng: np.random.Generator, count: int, radius_px: float) -> np.ndarray:
     """(n, n) periodic map of ``count`` soft round dots (bug holes, tie holes)."""
-    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32)
     out = np.zeros((n, n), np.float32)
     for _ in range(count):
         cx, cy = rng.uniform(0, n, 2)
         r = radius_px * rng.uniform(0.6, 1.4)
-        dx = np.abs(xx - cx)
-        dx = np.minimum(dx, n - dx)
-        dy = np.abs(yy - cy)
-        dy = np.minimum(dy, n - dy)
-        out = np.maximum(out, np.clip(1.5 - np.sqrt(dx * dx + dy * dy) / r, 0, 1))
+        w = int(np.ceil(1.5 * r)) + 1
+        xs = np.arange(int(cx) - w, int(cx) + w + 2)
+        ys = np.arange(int(cy) - w, int(cy) + w + 2)
+        d = np.sqrt((xs[None, :] - cx) ** 2 + (ys[:, None] - cy) ** 2)
+        patch = np.clip(1.5 - d / r, 0, 1).astype(np.float32)
+        iy, ix = np.ix_(ys % n, xs % n)
+        out[iy, ix] = np.maximum(out[iy, ix], patch)
     return out
 
 
@@ -242,33 +243,50 @@ class TextureAtlas:
         Returns:
             (P, 3) float32 linear albedo.
         """
-        tile = self.tile_m[mat]  # (P, 2)
-        texel = tile[:, 0] / self.size
-        lvl = np.log2(np.maximum(footprint_m / texel, 1.0))
-        lvl = np.minimum(np.floor(lvl + 0.3), self.levels - 1).astype(np.int64)
-        n = (self.size >> lvl).astype(np.float32)
-        x = (u_m / tile[:, 0]) % 1.0 * n - 0.5
-        y = (v_m / tile[:, 1]) % 1.0 * n - 0.5
+        mat = mat.astype(np.int32, copy=False)
+        inv_u = (1.0 / self.tile_m[:, 0]).astype(np.float32)[mat]
+        inv_v = (1.0 / self.tile_m[:, 1]).astype(np.float32)[mat]
+        # mip level: log2(footprint / texel) rounded slightly down (sharper), clamped
+        ratio = footprint_m * inv_u * np.float32(self.size)
+        lvl = np.frexp(np.maximum(ratio * np.float32(1.23), np.float32(1.0)))[1] - 1  # floor(log2(ratio) + 0.3)
+        np.minimum(lvl, self.levels - 1, out=lvl)
+        lvl = lvl.astype(np.int32, copy=False)
+        ni = np.right_shift(np.int32(self.size), lvl)
+        nf = ni.astype(np.float32)
+        x = u_m * inv_u
+        x -= np.floor(x)
+        x *= nf
+        x -= np.float32(0.5)
+        y = v_m * inv_v
+        y -= np.floor(y)
+        y *= nf
+        y -= np.float32(0.5)
         x0 = np.floor(x)
         y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None]
-        fy = (y - y0).astype(np.float32)[:, None]
-        ni = n.astype(np.int64)
-        x0i = x0.astype(np.int64) % ni
-        y0i = y0.astype(np.int64) % ni
-        x1i = (x0i + 1) % ni
-        y1i = (y0i + 1) % ni
-        b = self.base[mat, lvl]
-        r0 = b + y0i * ni
-        r1 = b + y1i * ni
+        fx = (x - x0)[:, None]
+        fy = (y - y0)[:, None]
+        x0i = x0.astype(np.int32)
+        y0i = y0.astype(np.int32)
+        x0i += np.where(x0i < 0, ni, 0).astype(np.int32)  # x0 >= -1: wrap without integer modulo
+        y0i += np.where(y0i < 0, ni, 0).astype(np.int32)
+        x1i = x0i + 1
+        x1i[x1i >= ni] = 0
+        y1i = y0i + 1
+        y1i[y1i >= ni] = 0
+        b = self.base32[mat, lvl]
+        r0 = b + y0i.astype(np.int64) * ni
+        r1 = b + y1i.astype(np.int64) * ni
         a = self.atlas_f32
+        top = np.take(a, r0 + x0i, axis=0)
+        top += (np.take(a, r0 + x1i, axis=0) - top) * fx
+        bot = np.take(a, r1 + x0i, axis=0)
+        bot += (np.take(a, r1 + x1i, axis=0) - bot) * fx
+        top += (bot - top) * fy
+        return top
 
-        def g(idx):
-            return np.take(a, idx, axis=0)
-
-        top = g(r0 + x0i) * (1 - fx) + g(r0 + x1i) * fx
-        bot = g(r1 + x0i) * (1 - fx) + g(r1 + x1i) * fx
-        return top * (1 - fy) + bot * fy
+    @property
+    def base32(self) -> np.ndarray:
+        return self.base
 
     @property
     def atlas_f32(self) -> np.ndarray:

@@ -34,6 +34,8 @@ class TrackConfig:
     min_inliers: int = 15  # below: weak tracking (depth ICP carries the pose in RGB-D)
     min_inlier_ratio: float = 0.3  # below this share of PnP inliers tracking counts as weak
     icp_fallback: bool = True  # RGB-D: point-to-plane ICP against the keyframe when colour is weak
+    icp_method: str = "projective"  # projective (fast, prior on the prediction) | open3d (tensor ICP, KD-tree)
+    icp_prior: float = 1.0  # projective ICP: weight of the pull towards the predicted pose
     icp_voxel_m: float = 0.04  # ICP point clouds are voxel-downsampled to this size
     icp_max_dist_m: float = 0.08  # ICP correspondence distance
     icp_iterations: int = 15
@@ -42,10 +44,11 @@ class TrackConfig:
     depth_min_m: float = 0.1
     depth_max_m: float = 6.0
     reloc_keyframes: int = 5  # relocalise against this many recent keyframes
+    reloc_icp_max_lost: int = 2  # RGB-D: depth-only relocalisation from the last pose after at most this many lost frames
     lost_frames_new_segment: int = 10  # lost longer than this: start a new segment
     mono_init_parallax_px: float = 25.0  # monocular: median parallax needed for the two-view start
     mono_min_init_points: int = 60  # monocular: triangulated points needed to accept the start
-    mono_min_angle_deg: float = 1.0  # monocular: minimum triangulation angle of a new point
+    mono_min_angle_deg: float = 2.0  # monocular: minimum triangulation angle of a new point
     stats_plot: bool = True  # write stats.png
     seed: int = 0  # RANSAC seed
 
@@ -76,5 +79,7 @@ class TrackConfig:
             raise ValueError(f"min_inliers must be >= 4 (PnP), got {self.min_inliers}")
         if not 0 < self.depth_min_m < self.depth_max_m:
             raise ValueError("need 0 < depth_min_m < depth_max_m")
+        if self.icp_method not in ("projective", "open3d"):
+            raise ValueError(f"icp_method must be projective or open3d, got {self.icp_method!r}")
         if self.local_map_keyframes < 1 or self.reloc_keyframes < 1:
             raise ValueError("local_map_keyframes and reloc_keyframes must be >= 1")

@@ -180,6 +180,9 @@ class KLTFrontEnd:
     # ---- per frame ---------------------------------------------------------------------------
     def track(self, grey: np.ndarray) -> Tracks:
         grey = np.ascontiguousarray(grey)
+        if self.prev_grey is not None and self.prev_grey.shape != grey.shape:
+            log.warning("image size changed from %s to %s: tracks restart", self.prev_grey.shape, grey.shape)
+            self.reset()
         pyr = self._pyramid(grey)
         n_tracked = 0
         if self.prev_pyr is not None and len(self.ids):

@@ -191,8 +191,6 @@ class MonoTracker(TrackerBase):
         keep = ~np.isin(cur[0], best[2])
         self.fe.set_tracks(np.concatenate([best[2], cur[0][keep]])[: cfg.max_corners],
                            np.concatenate([best[3], cur[1][keep]])[: cfg.max_corners])
-        for t, x in ((int(t), None) for t in best[2].tolist()):
-            pass
         return best[0], best[1]
 
     # ---- per frame ---------------------------------------------------------------------------
@@ -220,14 +218,15 @@ class MonoTracker(TrackerBase):
                 self.pending = []
                 self.lost_count = 0
                 self.velocity = np.eye(4)
-                return done("new_segment", base.copy(), keyframe=True, source="init")
+                r = done("new_segment", base.copy(), keyframe=False, source="init")
+                self._ref_result = r  # becomes a keyframe when the two-view start succeeds
+                return r
             # the reference is losing its tracks: restart from this frame
             common = np.intersect1d(ids, self.ref[2], assume_unique=True)
             if len(common) < cfg.mono_min_init_points:
                 self.lost_count = cfg.lost_frames_new_segment + 1
-                self.results_to_lost()
-                r = done("lost", None)
-                return r
+                self.pending = []
+                return done("lost", None)
             pose = self._try_initialise(index, timestamp, ids, uv, grey)
             if pose is None:
                 r = done("lost", None, source="waiting")
@@ -239,6 +238,7 @@ class MonoTracker(TrackerBase):
             kf = self._add_keyframe(index, timestamp, pose, ids, uv, grey)
             kf.extra["xyz"] = {int(t): self.map_xyz[int(t)] for t in ids.tolist() if int(t) in self.map_xyz}
             self._backfill()
+            self._ref_result.keyframe = True
             n = len(kf.extra["xyz"])
             return done("tracked", pose.copy(), keyframe=True, inliers=n, source="init")
 
@@ -270,9 +270,6 @@ class MonoTracker(TrackerBase):
             self._triangulate_new(kf)
         return done(status, pose.copy(), keyframe=is_kf, inliers=n_in,
                     parallax=par if np.isfinite(par) else -1.0, source=source)
-
-    def results_to_lost(self) -> None:
-        self.pending = []
 
     def _new_segment(self) -> None:
         log.info("monocular tracking lost for %d frames: a new segment starts (with a new scale)", self.lost_count)

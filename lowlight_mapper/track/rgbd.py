@@ -57,6 +57,28 @@ def sample_depth(depth_m: np.ndarray, uv: np.ndarray, dmin: float, dmax: float) 
     return np.where(valid, d, 0.0)
 
 
+def _vertex_normal_maps(depth_m: np.ndarray, intr: Intrinsics, step: int, dmin: float, dmax: float):
+    """Vertex map (h, w, 3) and normal map (h, w, 3) of every ``step``-th pixel; NaN where invalid."""
+    d = depth_m[::step, ::step].astype(np.float64)
+    h, w = d.shape
+    jj, ii = np.meshgrid(np.arange(w) * step, np.arange(h) * step)
+    V = np.stack([(jj - intr.cx) / intr.fx * d, (ii - intr.cy) / intr.fy * d, d], axis=-1)
+    bad = ~((d > dmin) & (d < dmax))
+    V[bad] = np.nan
+    dx = np.full_like(V, np.nan)
+    dy = np.full_like(V, np.nan)
+    dx[:, 1:-1] = V[:, 2:] - V[:, :-2]
+    dy[1:-1] = V[2:] - V[:-2]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = n / norm
+        # neighbours across a depth jump do not make a plane
+        jump = (np.linalg.norm(dx, axis=-1) > 0.1 * d * step / 2) | (np.linalg.norm(dy, axis=-1) > 0.1 * d * step / 2)
+    n[jump] = np.nan
+    return V, n
+
+
 class RGBDTracker(TrackerBase):
     """Metric RGB-D visual odometry (see the module docstring)."""
 
@@ -91,33 +113,106 @@ class RGBDTracker(TrackerBase):
 
     def icp(self, depth_m: np.ndarray, kf: Keyframe, init_world_from_cam: np.ndarray) -> tuple[np.ndarray | None, float]:
         """Point-to-plane ICP of ``depth_m`` against keyframe ``kf``; (world_from_cam or None, fitness)."""
+        if kf.depth_image is None:
+            return None, 0.0
+        init = invert_pose(kf.world_from_cam) @ init_world_from_cam  # kf_from_cur
+        if self.cfg.icp_method == "open3d":
+            T, fit = self._icp_open3d(depth_m, kf, init)
+        else:
+            T, fit = self._icp_projective(depth_m, kf, init)
+        if T is None or fit < self.cfg.icp_min_fitness:
+            return None, fit
+        return kf.world_from_cam @ T, fit
+
+    def _icp_projective(self, depth_m: np.ndarray, kf: Keyframe, init: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Projective-association point-to-plane ICP (KinectFusion style) with a prior on the initial pose.
+
+        Target: the keyframe's vertex and normal maps on a grid of every ``step``-th pixel; source:
+        the frame's depth on the same grid. Gauss-Newton on Huber-weighted point-to-plane residuals;
+        a weak prior (``icp_prior`` x the number of matches) pulls towards ``init``, so directions the
+        geometry does not constrain (a flat wall) keep the constant-velocity prediction instead of
+        sliding.
+        """
+        from ..geometry import so3_exp
+
+        cfg = self.cfg
+        step = 4 if depth_m.shape[1] >= 480 else 2
+        if kf.cloud is None:
+            kf.cloud = _vertex_normal_maps(kf.depth_image, self.intr, step, cfg.depth_min_m, min(cfg.depth_max_m, 4.0))
+        V, Nm = kf.cloud
+        d = depth_m[::step, ::step]
+        v, u = np.nonzero((d > cfg.depth_min_m) & (d < min(cfg.depth_max_m, 4.0)))
+        if len(v) < 100:
+            return None, 0.0
+        if len(v) > 6000:  # enough for 6 unknowns; keeps the cost bounded
+            keep = np.linspace(0, len(v) - 1, 6000).astype(np.int64)
+            v, u = v[keep], u[keep]
+        P = self.intr.backproject(np.stack([u * step, v * step], 1).astype(np.float64), d[v, u].astype(np.float64))
+        T = init.copy()
+        xi_acc = np.zeros(6)
+        h, w = V.shape[:2]
+        fx, fy, cx, cy = self.intr.fx, self.intr.fy, self.intr.cx, self.intr.cy
+        huber = 0.01
+        fit = 0.0
+        for it in range(cfg.icp_iterations):
+            Q = P @ T[:3, :3].T + T[:3, 3]
+            z = Q[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ju = np.rint((fx * Q[:, 0] / z + cx) / step)
+                iv = np.rint((fy * Q[:, 1] / z + cy) / step)
+            ok = (z > 0.05) & (ju >= 0) & (ju < w) & (iv >= 0) & (iv < h)
+            ju, iv = ju[ok].astype(np.int64), iv[ok].astype(np.int64)
+            q = Q[ok]
+            vt = V[iv, ju]
+            nt = Nm[iv, ju]
+            r = np.sum(nt * (q - vt), axis=1)
+            good = np.isfinite(r) & (np.linalg.norm(q - vt, axis=1) < cfg.icp_max_dist_m)
+            n_good = int(good.sum())
+            fit = n_good / len(P)
+            if n_good < 50:
+                return None, fit
+            q, nt, r = q[good], nt[good], r[good]
+            wgt = np.where(np.abs(r) < huber, 1.0, huber / np.abs(r))
+            J = np.concatenate([np.cross(q, nt), nt], axis=1)  # d r / d (omega, t)
+            H = (J * wgt[:, None]).T @ J
+            g = (J * wgt[:, None]).T @ r
+            lam = cfg.icp_prior * n_good * 1e-4
+            H += lam * np.eye(6)
+            g += lam * xi_acc
+            try:
+                dx = -np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                return None, fit
+            dT = np.eye(4)
+            dT[:3, :3] = so3_exp(dx[:3])
+            dT[:3, 3] = dx[3:]
+            T = dT @ T
+            xi_acc += dx
+            if np.linalg.norm(dx[:3]) < 1e-5 and np.linalg.norm(dx[3:]) < 1e-5:
+                break
+        return T, fit
+
+    def _icp_open3d(self, depth_m: np.ndarray, kf: Keyframe, init: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """Open3D tensor point-to-plane ICP on voxel-downsampled clouds (KD-tree association)."""
         import open3d as o3d
 
         cfg = self.cfg
-        if kf.depth_image is None:
-            return None, 0.0
-        if kf.cloud is None:
-            kf.cloud = self._cloud(kf.depth_image, normals=True) or False
-        if kf.cloud is False:
-            return None, 0.0
+        if kf.extra.get("o3d_cloud") is None:
+            kf.extra["o3d_cloud"] = self._cloud(kf.depth_image, normals=True) or False
+        tgt = kf.extra["o3d_cloud"]
         src = self._cloud(depth_m, normals=False)
-        if src is None:
+        if tgt is False or src is None:
             return None, 0.0
-        init = invert_pose(kf.world_from_cam) @ init_world_from_cam  # kf_from_cur
         reg = o3d.t.pipelines.registration
         try:
-            res = reg.icp(src, kf.cloud, cfg.icp_max_dist_m, o3d.core.Tensor(init),
+            res = reg.icp(src, tgt, cfg.icp_max_dist_m, o3d.core.Tensor(init),
                           reg.TransformationEstimationPointToPlane(),
                           reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5,
                                                      max_iteration=cfg.icp_iterations))
         except RuntimeError as e:  # degenerate clouds
             log.debug("ICP failed: %s", e)
             return None, 0.0
-        fit = float(res.fitness)
-        if fit < cfg.icp_min_fitness:
-            return None, fit
-        T = res.transformation.numpy().astype(np.float64)
-        return kf.world_from_cam @ T, fit
+        return res.transformation.numpy().astype(np.float64), float(res.fitness)
 
     # ---- map ---------------------------------------------------------------------------------
     def _correspondences(self, ids: np.ndarray, uv: np.ndarray):
@@ -179,7 +274,10 @@ class RGBDTracker(TrackerBase):
             self.fe.set_tracks(np.concatenate([ids, cur[0][keep]])[: cfg.max_corners],
                                np.concatenate([uv, cur[1][keep]])[: cfg.max_corners])
             return best[0], best[1], best[2]
-        if depth_m is not None and cfg.icp_fallback and self.keyframes and self.last_pose is not None:
+        # depth alone only bridges short gaps: after a long one the last pose is no valid start
+        # (and a symmetric room looks alike from many poses)
+        if (depth_m is not None and cfg.icp_fallback and self.keyframes and self.last_pose is not None
+                and self.lost_count <= cfg.reloc_icp_max_lost):
             kf = self.recent_keyframes(1)
             if kf:
                 pose, fit = self.icp(depth_m, kf[0], self.last_pose)
@@ -201,8 +299,7 @@ class RGBDTracker(TrackerBase):
             self.results.append(r)
             return r
 
-        # start of a segment (first frame, or after a long loss)
-        if self.segment < 0 or self.lost_count > cfg.lost_frames_new_segment:
+        def start_segment():
             start = np.eye(4) if self.last_pose is None else self.last_pose
             d = sample_depth(depth_m, uv, cfg.depth_min_m, cfg.depth_max_m) if depth_m is not None else np.zeros(len(ids))
             if (d > 0).sum() < cfg.min_inliers and self.segment >= 0:
@@ -216,6 +313,9 @@ class RGBDTracker(TrackerBase):
                 log.info("frame %d: new segment %d", index, self.segment)
             self._make_keyframe(index, timestamp, start, ids, uv, grey, depth_m)
             return done("new_segment", start.copy(), keyframe=True, inliers=int((d > 0).sum()), source="init")
+
+        if self.segment < 0:  # the first frame
+            return start_segment()
 
         pred = self.predicted_pose()
         sel, obj, img = self._correspondences(ids, uv)
@@ -232,12 +332,17 @@ class RGBDTracker(TrackerBase):
             init = pose if pose is not None else pred
             if kf and init is not None:
                 p_icp, fit = self.icp(depth_m, kf[0], init)
+                log.debug("frame %d: ICP fallback fitness %.3f (%s)", index, fit, "ok" if p_icp is not None else "rejected")
                 if p_icp is not None and not motion_too_large(self.last_pose, p_icp, cfg.max_motion_m):
                     pose, source, weak = p_icp, "icp", False
         status = "tracked"
         if weak or pose is None:
             pose, n_in, source = self.relocalise(depth_m)
             if pose is None:
+                if self.lost_count >= cfg.lost_frames_new_segment:
+                    # lost too long and nothing to relocalise against: a new segment from here
+                    self.lost_count += 1
+                    return start_segment()
                 self.mark_lost()
                 return done("lost", None, inliers=n_in)
             status = "relocalised"
@@ -254,8 +359,14 @@ class RGBDTracker(TrackerBase):
         n_map = sum(1 for t in ids.tolist() if t in self.map_xyz)
         # few tracks with 3-D points: a keyframe helps only when enough new corners can get one
         starving = n_map < cfg.keyframe_min_map_points and len(ids) - n_map >= max(10, cfg.keyframe_min_map_points // 3)
-        is_kf = (status == "relocalised" or par > cfg.keyframe_parallax_px or share < cfg.keyframe_min_tracked
-                 or starving)
+        if source in ("icp", "reloc-icp"):
+            # depth carried the pose: keep the ICP target unless the view moved on or new corners can anchor
+            kf_last = self.recent_keyframes(1)
+            moved = bool(kf_last) and motion_too_large(kf_last[0].world_from_cam, pose, 0.15, 10.0)
+            is_kf = moved or starving
+        else:
+            is_kf = (status == "relocalised" or par > cfg.keyframe_parallax_px or share < cfg.keyframe_min_tracked
+                     or starving)
         if is_kf:
             self._make_keyframe(index, timestamp, pose, ids, uv, grey, depth_m)
         return done(status, pose.copy(), keyframe=is_kf, inliers=n_in, parallax=par if np.isfinite(par) else -1.0,

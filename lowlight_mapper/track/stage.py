@@ -61,6 +61,15 @@ def run_tracker(tracker: TrackerBase, frames: Iterable[tuple[int, float, np.ndar
     return out
 
 
+def enhanced_frames(seq, enhancer, use_depth: bool = True, batch_size: int = 8):
+    """Grey enhanced on the fly by ``enhancer`` (``enhance.api.Enhancer``), depth from the recording."""
+    from ..enhance.stage import enhance_frames
+
+    enhancer.reset()
+    for fr, grey, _color, _ms in enhance_frames(enhancer, (f for f in seq), batch_size):
+        yield fr.index, fr.timestamp, grey, (fr.depth_m if use_depth else None)
+
+
 def sequence_frames(seq, frames=None, use_depth: bool = True) -> Iterator[tuple[int, float, np.ndarray, np.ndarray | None]]:
     """Grey from ``frames`` (a FrameStore) when it holds the frame, else from the recording; depth from the recording."""
     for fr in seq:
@@ -229,8 +238,13 @@ def write_outputs(tracker: TrackerBase, results: list[FrameResult], intrinsics: 
     return summary
 
 
-def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_track") -> dict:
-    """Track ``seq`` (grey from ``frames`` when given) and write the stage files into ``out_dir``."""
+def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_track", enhancer=None) -> dict:
+    """Track ``seq`` (grey from ``frames`` when given) and write the stage files into ``out_dir``.
+
+    ``frames``: a FrameStore of enhanced frames (the enhance stage's output) or None (the
+    recording's grey). ``enhancer``: alternatively an ``enhance.api.Enhancer`` applied on the fly
+    (the ``track`` command's ``--enhance``).
+    """
     out_dir = Path(out_dir)
     if len(seq) == 0:
         raise InputError(getattr(seq, "path", None), "recording has no frames")
@@ -242,8 +256,10 @@ def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_tr
         log.info("monocular tracking: the trajectory's scale is arbitrary (not metric)")
     tracker = make_tracker(cfg, intr, mode)
     t0 = time.perf_counter()
-    results = run_tracker(tracker, sequence_frames(seq, frames, use_depth=(mode == "rgbd")), total=len(seq),
-                          desc=f"track {mode}")
+    use_depth = mode == "rgbd"
+    src = (enhanced_frames(seq, enhancer, use_depth) if enhancer is not None and frames is None
+           else sequence_frames(seq, frames, use_depth))
+    results = run_tracker(tracker, src, total=len(seq), desc=f"track {mode}")
     wall = time.perf_counter() - t0
     summary = write_outputs(tracker, results, intr, out_dir, plot=cfg.stats_plot)
     summary["wall_s"] = round(wall, 3)

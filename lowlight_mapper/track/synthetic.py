@@ -1,14 +1,15 @@
 """A small ray-cast textured room with known poses and depth, for tracker tests and benchmarks.
 
-The room is a box with a few blocks inside; every surface carries a block texture (random grey
-levels on a 3-D lattice of two scales, so each wall shows a checker of random squares with sharp
-corners). Images are rendered at twice the resolution and averaged down (anti-aliasing), depth
+The room is a box with a few blocks inside; every surface carries smooth value noise (random grey
+levels on a 3-D lattice of two scales, interpolated with smoothstep weights: blobs and saddles
+that Shi-Tomasi finds, free of aliasing). Images are rendered at twice the resolution and averaged down (anti-aliasing), depth
 is the z-depth of the ray hit (metres). Nothing here is used by the pipeline on real data.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -29,10 +30,24 @@ def _hash3(ijk: np.ndarray, salt: int) -> np.ndarray:
     return ((h ^ (h >> 16)) & 0xFF).astype(np.float64) / 255.0
 
 
+def _value_noise(x: np.ndarray, salt: int) -> np.ndarray:
+    """Trilinear value noise with smoothstep weights: random lattice values, continuous in between."""
+    i0 = np.floor(x)
+    f = x - i0
+    f = f * f * (3.0 - 2.0 * f)
+    out = np.zeros(len(x))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                w = (f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1]) * (f[:, 2] if dz else 1 - f[:, 2])
+                out += w * _hash3(i0 + np.array([dx, dy, dz]), salt)
+    return out
+
+
 class TexturedRoom:
     """Ray-cast room ``size`` metres (x, y, z) centred at the origin, y pointing down like OpenCV."""
 
-    def __init__(self, size=(6.0, 3.0, 6.0), blocks: int = 6, seed: int = 0):
+    def __init__(self, size=(4.0, 2.6, 4.0), blocks: int = 6, seed: int = 0):
         import open3d as o3d
 
         rng = np.random.default_rng(seed)
@@ -45,16 +60,15 @@ class TexturedRoom:
             w, h, d = rng.uniform(0.3, 0.9, 3)
             b = o3d.geometry.TriangleMesh.create_box(w, h, d)
             c = np.array([rng.uniform(-sx / 2 + 0.6, sx / 2 - 1.2), sy / 2 - h, rng.uniform(-sz / 2 + 0.6, sz / 2 - 1.2)])
-            if np.hypot(c[0], c[2]) < 1.5:  # keep the middle free for the camera
-                c[0] += 1.6 * np.sign(c[0] or 1.0)
+            if np.hypot(c[0], c[2]) < 1.0:  # keep the middle free for the camera
+                c[0] = np.clip(c[0] + 1.1 * np.sign(c[0] or 1.0), -sx / 2 + 0.1, sx / 2 - 1.0)
             b.translate(c)
             self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(b))
         self.seed = seed
 
     def texture(self, p: np.ndarray) -> np.ndarray:
-        coarse = _hash3(np.floor(p / 0.25), self.seed)
-        fine = _hash3(np.floor(p / 0.08), self.seed + 1)
-        return 0.15 + 0.55 * coarse + 0.3 * fine
+        """Grey in [0, 1] at world points (N, 3): smooth value noise at two scales (no aliasing)."""
+        return 0.1 + 0.6 * _value_noise(p / 0.15, self.seed) + 0.3 * _value_noise(p / 0.05, self.seed + 1)
 
     def render(self, intr: Intrinsics, world_from_cam: np.ndarray, supersample: int = 2,
                brightness: float = 1.0) -> RenderedFrame:
@@ -108,3 +122,33 @@ def orbit_trajectory(n: int, step_m: float = 0.01, yaw_deg_per_frame: float = 0.
 def default_intrinsics(width: int = 320, height: int = 240) -> Intrinsics:
     f = 0.8 * width
     return Intrinsics(width, height, f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def render_sequence(n: int = 40, width: int = 320, height: int = 240, step_m: float = 0.01,
+                    yaw_deg_per_frame: float = 0.4, seed: int = 0, room: TexturedRoom | None = None,
+                    supersample: int = 2):
+    """(intrinsics, list of RenderedFrame) along :func:`orbit_trajectory`."""
+    intr = default_intrinsics(width, height)
+    room = room or TexturedRoom(seed=seed)
+    poses = orbit_trajectory(n, step_m, yaw_deg_per_frame, seed)
+    return intr, [room.render(intr, p, supersample) for p in poses]
+
+
+def as_sequence(intr: Intrinsics, frames: list[RenderedFrame], rate_hz: float = 30.0, with_depth: bool = True):
+    """Rendered frames as an in-memory :class:`~lowlight_mapper.io.base.Sequence` (with ground truth)."""
+    from ..geometry import Trajectory
+    from ..io.base import Frame, Sequence
+
+    class _Rendered(Sequence):
+        format = "rendered"
+        sensor = "rgbd" if with_depth else "mono"
+
+        def _load(self, index: int) -> Frame:
+            f = frames[index]
+            return Frame(index, float(self.timestamps[index]), intr, grey_u8=f.grey_u8,
+                         depth_m=f.depth_m if with_depth else None, world_from_cam_gt=f.world_from_cam)
+
+    ts = np.arange(len(frames)) / rate_hz
+    seq = _Rendered(Path("rendered"), intr, ts, ("grey", "depth") if with_depth else ("grey",))
+    seq.groundtruth = Trajectory(ts, np.stack([f.world_from_cam for f in frames]))
+    return seq

@@ -1,0 +1,215 @@
+"""``lowlight-mapper bench refine``: our tracking + refinement beside COLMAP (pycolmap SIFT + sequential
+matching + incremental mapping on every 3rd frame).
+
+Sequences:
+
+* ``room-loop``: the synthetic textured room of :mod:`lowlight_mapper.refine.synthetic` (RGB-D,
+  known truth, the walk revisits its start); ours = the synthetic VO with drift + refinement,
+  COLMAP on the rendered keyframes.
+* ``redkitchen lit``: 7-Scenes redkitchen (``shared/data/redkitchen_0000_0499``), the KLT VO of the
+  track stage + refinement; COLMAP on every 3rd colour frame (grey).
+* ``redkitchen dark``: the same frames darkened by the project's low-light camera model
+  (:mod:`lowlight_mapper.synth.darken`, level ``dark``), enhanced (recipe's enhancer) and tracked;
+  COLMAP on the dark frames as a camera would give them.
+
+Per row: frames, share of frames (COLMAP: mapped images) with a pose, ATE after Sim(3) and SE(3)
+alignment (cm), the Sim(3) scale, seconds per frame and in total. Times are wall-clock on this
+machine; the stamp says which machine and how loaded it may have been.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import Trajectory
+from .common import Table
+
+log = logging.getLogger(__name__)
+
+COLUMNS = ["sequence", "method", "frames", "with pose %", "ATE sim3 cm", "ATE se3 cm", "scale", "s/frame", "total s"]
+
+
+def _ate(est: Trajectory, gt: Trajectory):
+    from ..evaluate.ate import ate
+
+    a = ate(est, gt, align="sim3", max_dt=0.005)
+    b = ate(est, gt, align="se3", max_dt=0.005)
+    return 100 * a.rmse, 100 * b.rmse, a.scale, a.n_matched
+
+
+def colmap_peer(frames: list[tuple[int, float, np.ndarray]], intr, work: Path, step: int = 3) -> tuple[Trajectory, dict]:
+    """pycolmap SIFT + sequential matching + incremental mapping on every ``step``-th frame.
+
+    Returns the largest model's trajectory (``world_from_cam`` at the frame times, COLMAP's
+    arbitrary gauge) and numbers (images, registered, seconds).
+    """
+    import cv2
+    import pycolmap
+
+    if work.exists():
+        shutil.rmtree(work)
+    img_dir = work / "images"
+    img_dir.mkdir(parents=True)
+    use = frames[::step]
+    t_of = {}
+    for idx, ts, grey in use:
+        name = f"{idx:06d}.png"
+        cv2.imwrite(str(img_dir / name), grey)
+        t_of[name] = ts
+    t0 = time.perf_counter()
+    db = work / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{intr.fx},{intr.fy},{intr.cx},{intr.cy}"
+    pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                              device=pycolmap.Device.cpu)
+    pycolmap.match_sequential(db, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_extra_params = False
+    (work / "sparse").mkdir()
+    recs = pycolmap.incremental_mapping(db, img_dir, work / "sparse", opts)
+    secs = time.perf_counter() - t0
+    if not recs:
+        return Trajectory(np.zeros(0), np.zeros((0, 4, 4))), {"images": len(use), "registered": 0, "seconds": secs}
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    rows = []
+    for iid in rec.reg_image_ids():
+        img = rec.image(iid)
+        T = np.eye(4)
+        T[:3, :4] = img.cam_from_world().matrix()
+        rows.append((t_of[img.name], np.linalg.inv(T)))
+    rows.sort(key=lambda r: r[0])
+    traj = Trajectory(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]))
+    return traj, {"images": len(use), "registered": len(rows), "seconds": secs}
+
+
+def _ours(seq, recipe, frames, work: Path) -> tuple[Trajectory, Trajectory, dict]:
+    """Track stage + refine stage; (VO trajectory, refined trajectory, timings)."""
+    from ..io.framestore import FrameStore
+    from ..refine.stage import refine_stage
+    from ..track.stage import track_stage
+
+    track_dir, refine_dir = work / "20_track", work / "30_refine"
+    t0 = time.perf_counter()
+    track_stage(recipe.track, seq, frames, track_dir)
+    t1 = time.perf_counter()
+    loop_frames = frames
+    if loop_frames is None:  # loop closure looks at the keyframes' grey images
+        z = np.load(track_dir / "tracks.npz")
+        with FrameStore(work / "kf_frames") as fs:
+            for f in z["kf_frames"]:
+                fr = seq[int(f)]
+                fs.write(int(f), fr.timestamp, fr.grey_u8)
+        loop_frames = FrameStore(work / "kf_frames")
+    t2 = time.perf_counter()
+    refine_stage(recipe.refine, seq, loop_frames, track_dir, refine_dir)
+    t3 = time.perf_counter()
+    return (Trajectory.read_tum(track_dir / "trajectory.tum"), Trajectory.read_tum(refine_dir / "trajectory.tum"),
+            {"track_s": t1 - t0, "refine_s": t3 - t2})
+
+
+def _room(table: Table, work: Path, quick: bool) -> None:
+    from ..io.framestore import FrameStore
+    from ..refine.config import RefineConfig
+    from ..refine.stage import refine_stage
+    from ..refine.synthetic import make_synthetic_track
+
+    n = 150 if quick else 240
+    syn = make_synthetic_track(n_frames=n, mode="rgbd", seed=0)
+    track = syn.write(work / "room" / "20_track", work / "room" / "frames")
+    t = time.perf_counter()
+    refine_stage(RefineConfig(), None, FrameStore(work / "room" / "frames"), track, work / "room" / "30_refine")
+    dt = time.perf_counter() - t
+    gt = syn.groundtruth
+    a = _ate(syn.data.trajectory, gt)
+    table.add("room-loop (synthetic)", "VO with drift (synthetic)", n, 100.0, a[0], a[1], a[2], None, None)
+    r = _ate(Trajectory.read_tum(work / "room" / "30_refine" / "trajectory.tum"), gt)
+    table.add("room-loop (synthetic)", "ours: refine", n, 100.0, r[0], r[1], r[2], dt / n, dt)
+    fs = FrameStore(work / "room" / "frames")
+    frames = [(f, fs.index[f], fs.grey(f)) for f in sorted(fs.index)]
+    traj, info = colmap_peer(frames, syn.data.intrinsics, work / "room" / "colmap", step=1)
+    if len(traj) >= 3:
+        c = _ate(traj, gt)
+        table.add("room-loop (synthetic)", "COLMAP (keyframes)", len(frames), 100 * info["registered"] / info["images"],
+                  c[0], c[1], c[2], info["seconds"] / len(frames), info["seconds"])
+
+
+def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool) -> None:
+    import dataclasses
+
+    from ..config import load_recipe
+    from ..io.framestore import FrameStore
+    from ..io.open import open_sequence
+
+    n = 150 if quick else 500
+    recipe = load_recipe("sevenscenes", [f"reader.stop={n}"])
+    seq = open_sequence(data / "redkitchen_0000_0499", recipe)
+    name = "redkitchen " + ("dark" if dark else "lit")
+    frames = None
+    if dark:
+        from ..synth.darken import darken_sequence, params_for_level
+
+        dpath = work / "kitchen_dark_rec"
+        if not dpath.exists():
+            darken_sequence(seq, dpath, params_for_level("dark"))
+        seq = open_sequence(dpath, recipe)
+        from ..enhance.stage import enhance_stage
+
+        t = time.perf_counter()
+        enhance_stage(recipe.enhance, seq, work / "kitchen_dark" / "10_enhance")
+        enh_s = time.perf_counter() - t
+        frames = FrameStore(work / "kitchen_dark" / "10_enhance" / "frames")
+    gt = seq.groundtruth
+    sub = work / ("kitchen_dark" if dark else "kitchen_lit")
+    vo, ref, tm = _ours(seq, recipe, frames, sub)
+    nf = len(seq)
+    a = _ate(vo, gt)
+    table.add(name, "ours: KLT VO" + (" (enhanced)" if dark else ""), nf, 100 * a[3] / nf, a[0], a[1], a[2],
+              tm["track_s"] / nf, tm["track_s"])
+    r = _ate(ref, gt)
+    tot = tm["track_s"] + tm["refine_s"] + (enh_s if dark else 0.0)
+    table.add(name, "ours: " + ("enhance + " if dark else "") + "VO + refine", nf, 100 * r[3] / nf, r[0], r[1], r[2],
+              tot / nf, tot)
+    grey = [(fr.index, fr.timestamp, fr.grey_u8) for fr in seq]
+    traj, info = colmap_peer(grey, seq.intrinsics, sub / "colmap", step=3)
+    if len(traj) >= 3:
+        c = _ate(traj, gt)
+        c_ate = (c[0], c[1], c[2])
+    else:
+        c_ate = (None, None, None)
+    table.add(name, "COLMAP (every 3rd frame" + (", dark" if dark else "") + ")", info["images"],
+              100 * info["registered"] / max(info["images"], 1), *c_ate, info["seconds"] / max(info["images"], 1),
+              info["seconds"])
+    seq.close()
+
+
+def run(args) -> list[Table]:
+    from ..data import shared_data_dir
+
+    quick = bool(getattr(args, "quick", False))
+    work = Path(getattr(args, "out", "bench_results")) / "refine_work"
+    work.mkdir(parents=True, exist_ok=True)
+    table = Table("Refinement vs COLMAP: trajectory accuracy and time", COLUMNS)
+    _room(table, work, quick)
+    data = shared_data_dir(getattr(args, "data", None))
+    if data is not None and (data / "redkitchen_0000_0499").is_dir():
+        _kitchen(table, data, work, quick, dark=False)
+        try:
+            import importlib
+
+            importlib.import_module("lowlight_mapper.synth.darken")
+            _kitchen(table, data, work, quick, dark=True)
+        except ImportError as e:
+            table.notes.append(f"redkitchen dark skipped: {e}")
+    else:
+        table.notes.append("redkitchen skipped: shared data not found")
+    table.notes.append("ATE in cm after Sim(3) / SE(3) alignment to the ground truth; 7-Scenes truth is KinectFusion's "
+                       "(a few cm accurate). s/frame: wall time over all frames of the sequence (COLMAP: over the "
+                       "images it was given). Ours includes tracking (and enhancement for dark).")
+    return [table]

@@ -1,0 +1,78 @@
+"""Real data: the redkitchen frames (7-Scenes) and the EuRoC excerpt; skipped without ../shared/data."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lowlight_mapper.track.config import TrackConfig
+
+from conftest import need_data
+
+
+@pytest.fixture(scope="module")
+def kitchen100(shared_data):
+    from lowlight_mapper.bench.track import kitchen_sequence, load_frames
+
+    need_data(shared_data, "redkitchen_0000_0499")
+    seq = kitchen_sequence(shared_data, 100, registered=True)
+    return seq, load_frames(seq)
+
+
+def test_redkitchen_first_100_frames_ate(kitchen100):
+    from lowlight_mapper.bench.track import evaluate, run_ours
+
+    seq, frames = kitchen100
+    r = run_ours(frames, [f["grey"] for f in frames], seq.intrinsics, TrackConfig())
+    ev = evaluate(r["poses"], frames)
+    assert r["share"] == 1.0 and r["lost"] == 0 and r["segments"] == 1
+    # measured: ATE_BOUND_NOTE
+    assert ev["ate_sim3"] < ATE_SIM3_BOUND
+    assert ev["ate_se3"] < ATE_SE3_BOUND
+    assert 0.85 < ev["scale"] < 1.2
+
+
+def test_redkitchen_dark_stretch_keeps_the_track(kitchen100):
+    """Frames 40-59 nearly black (colour only): depth carries the pose, nothing is lost."""
+    from lowlight_mapper.bench.track import evaluate, run_ours
+
+    seq, frames = kitchen100
+    greys = [f["grey"] if not 40 <= f["index"] < 60 else (f["grey"] // 40) for f in frames]
+    r = run_ours(frames, greys, seq.intrinsics, TrackConfig())
+    ev = evaluate(r["poses"], frames)
+    assert r["share"] == 1.0 and r["segments"] == 1
+    assert r["depth_carried"] >= 5
+    assert ev["ate_sim3"] < DARK_BOUND
+
+
+def test_cli_track_writes_a_run_folder(shared_data, tmp_path):
+    src = need_data(shared_data, "redkitchen_0000_0499")
+    out = tmp_path / "trk"
+    cmd = [sys.executable, "-m", "lowlight_mapper.cli", "-q", "track", str(src), "--out", str(out), "--enhance", "none",
+           "--set", "reader.stop=15"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "15 frames" in p.stdout
+    for f in ("trajectory.tum", "frames.csv", "keyframes.txt", "tracks.npz", "intrinsics.json", "stats.png"):
+        assert (out / f).is_file()
+    p2 = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # exists, no --force
+    assert p2.returncode == 1 and "exists" in p2.stderr and len(p2.stderr.strip().splitlines()) == 1
+    p3 = subprocess.run(cmd[:-2] + ["--set", "track.frontend=sift"], capture_output=True, text=True, timeout=300)
+    assert p3.returncode == 1 and "frontend" in p3.stderr
+
+
+def test_euroc_mono_tracks_the_excerpt(shared_data):
+    """EuRoC cam0 (drone on the ground, 1.7 cm of motion): monocular runs over every frame without a crash."""
+    from lowlight_mapper.io.open import open_sequence
+    from lowlight_mapper.track.stage import make_tracker, run_tracker, sequence_frames
+
+    src = need_data(shared_data, "euroc_v1_01_first50")
+    seq = open_sequence(src)
+    assert not seq.intrinsics.has_distortion  # undistorted by the reader
+    tr = make_tracker(TrackConfig(), seq.intrinsics, "mono")
+    res = run_tracker(tr, sequence_frames(seq, None, use_depth=False))
+    assert len(res) == len(seq)
+    assert res[0].status == "new_segment"
+    assert all(r.corners > 100 for r in res)  # 200 corners kept alive on real grey images
+    assert np.median([r.tracked for r in res[1:]]) > 180
