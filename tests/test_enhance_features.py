@@ -71,5 +71,11 @@ def test_klt_confirmed_on_known_motion():
 
 def test_flicker_zero_for_identical_frames():
     x = _checker()
-    assert F.flicker([x, x, x]) == {"mean_change": 0.0, "lowpass_change": 0.0}
+    assert F.flicker([x, x, x]) == {"mean_change": 0.0, "lowpass_change": 0.0, "relative_change": 0.0}
+    rng = np.random.default_rng(0)
+    noisy = [x * 0.1 + rng.normal(0, 0.01, x.shape).astype(np.float32) for _ in range(4)]
+    # a pure gain scales the change but not the relative change
+    a, b = F.flicker(noisy), F.flicker([n * 4 for n in noisy])
+    assert b["lowpass_change"] == pytest.approx(4 * a["lowpass_change"], rel=1e-3)
+    assert b["relative_change"] == pytest.approx(a["relative_change"], rel=1e-3)
     assert F.flicker([x, x * 0.9])["mean_change"] > 5.0

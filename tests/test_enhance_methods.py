@@ -90,12 +90,27 @@ def test_uvle_fast_close_to_full_and_temporal_smoothing():
     full = get_enhancer(EnhanceConfig(method="uvle-full")).enhance_f32(f)
     assert abs(fast.mean() - full.mean()) < 0.1 * full.mean()
     sm = get_enhancer(EnhanceConfig(method="uvle", temporal_smoothing=0.9))
-    a = sm.enhance_f32(f)
-    b = sm.enhance_f32(np.clip(f.astype(int) * 2, 0, 255).astype(np.uint8))  # maps pulled towards frame 1
+    f2 = np.clip(f.astype(int) * 2, 0, 255).astype(np.uint8)
+    sm.enhance_f32(f)
+    b = sm.enhance_f32(f2)  # maps pulled towards those of frame 1
     sm.reset()
-    c = sm.enhance_f32(np.clip(f.astype(int) * 2, 0, 255).astype(np.uint8))
-    assert not np.allclose(b, c)
-    assert np.allclose(sm.enhance_f32(f) * 0 + a, a)
+    c = sm.enhance_f32(f2)  # after reset: no memory, equal to the unsmoothed result
+    assert np.allclose(c, get_enhancer(EnhanceConfig(method="uvle")).enhance_f32(f2), atol=1e-6)
+    assert np.abs(b - c).mean() > 1e-3
+
+
+def test_uvle_does_not_flicker_on_a_static_noisy_scene():
+    from lowlight_mapper.evaluate.features import flicker
+
+    rng = np.random.default_rng(0)
+    clean = _dark(120, 160, seed=0)
+    frames = [np.clip((clean + rng.normal(0, 0.006, clean.shape)) * 255, 0, 255).astype(np.uint8) for _ in range(6)]
+    enh = get_enhancer(EnhanceConfig(method="uvle"))
+    out = [enh.enhance(fr)[0] for fr in frames]
+    raw, e = flicker(frames), flicker(out)
+    assert np.mean([o.mean() for o in out]) > 2 * np.mean([fr.mean() for fr in frames])
+    assert e["mean_change"] < 0.5  # grey levels, frame to frame
+    assert e["relative_change"] < 1.5 * raw["relative_change"]  # no flicker beyond the gained noise
 
 
 class _FakeSeq:
@@ -161,3 +176,27 @@ def test_peers_load_published_weights(shared_data):
     for m in ("zero-dce", "zero-dce-pp"):
         g, _ = get_enhancer(EnhanceConfig(method=m)).enhance(f)
         assert g.mean() > 2.0 * f.mean(), m
+
+
+def test_cli_enhance_recording_keeps_depth_and_poses(shared_data, tmp_path):
+    import shutil
+
+    from conftest import need_data
+    from lowlight_mapper.cli import main
+    from lowlight_mapper.io.open import open_sequence
+
+    src_root = need_data(shared_data, "redkitchen_0000_0499")
+    src = tmp_path / "rec"
+    src.mkdir()
+    shutil.copy(src_root / "camera-intrinsics.txt", src)
+    for i in range(3):
+        for ext in ("color.jpg", "depth.png", "pose.txt"):
+            shutil.copy(src_root / f"frame-{i:06d}.{ext}", src)
+    out = tmp_path / "enh"
+    assert main(["enhance", str(src), str(out), "--method", "gamma"]) == 0
+    a, b = open_sequence(src), open_sequence(out)
+    assert b.format == "7scenes" and len(b) == 3
+    fa, fb = a[1], b[1]
+    assert fb.grey_u8.mean() > fa.grey_u8.mean() + 20
+    assert np.array_equal(fa.depth_m, fb.depth_m)
+    assert np.allclose(fa.world_from_cam_gt, fb.world_from_cam_gt)

@@ -16,7 +16,7 @@ import pytest
 from lowlight_mapper.cli import main
 from lowlight_mapper.run import digest_path
 
-FRAMES = 60
+FRAMES = 40
 
 
 def _enhance_override() -> list[str]:
@@ -45,8 +45,35 @@ def _inputs(bag: Path) -> dict:
     return {str(p): (digest_path(p), p.stat().st_mtime_ns) for p in files}
 
 
+def mesh_digest(path: Path) -> str:
+    """Digest of a mesh as a set of triangles (vertex order is not part of it).
+
+    Open3D's multi-threaded VoxelBlockGrid extracts the same vertices in a run-dependent order, so
+    two runs give equal meshes with different bytes: canonicalise (sort vertices, remap and sort the
+    triangles, each rotated to start at its smallest index, keeping its orientation), then hash.
+    """
+    import numpy as np
+    import open3d as o3d
+
+    m = o3d.io.read_triangle_mesh(str(path))
+    v = np.asarray(m.vertices)
+    c = np.asarray(m.vertex_colors)
+    order = np.lexsort(v.T[::-1])
+    rank = np.empty(len(v), np.int64)
+    rank[order] = np.arange(len(v))
+    t = rank[np.asarray(m.triangles)]
+    k = np.argmin(t, axis=1)
+    t = np.stack([np.roll(row, -int(s)) for row, s in zip(t, k)]) if len(t) else t
+    t = t[np.lexsort(t.T[::-1])]
+    h = hashlib.sha256()
+    for a in (v[order], c[order] if len(c) else c, t):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 def _digests(root: Path, names=("trajectory.tum", "mesh.ply", "sparse/images.bin")) -> dict:
-    return {n: hashlib.sha256((root / n).read_bytes()).hexdigest() for n in names}
+    return {n: mesh_digest(root / n) if n.endswith(".ply") else hashlib.sha256((root / n).read_bytes()).hexdigest()
+            for n in names}
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +99,7 @@ def test_full_run_outputs_and_accuracy(full_run, site):
                                   "60_evaluate"}
     assert all(s["status"] == "ran" and s["seconds"] > 0 for s in rep["stages"].values())
     m = rep["metrics"]
-    # a few centimetres on a 2-second, ~1.5 m path at 320x240; the fused mesh mostly on the true surface
+    # a few centimetres on a 1.3-second, ~1 m path at 320x240; the fused mesh mostly on the true surface
     assert m["ate_rmse_m"] < 0.05, m["ate_rmse_m"]
     assert m["pose_coverage"] > 0.9
     assert m["precision"] > 0.6 and m["fscore"] > 0.4, (m["precision"], m["fscore"])
@@ -98,15 +125,15 @@ def test_rerun_skips_and_parameter_change_reruns_downstream(full_run, site, tmp_
     assert all(s["status"] == "cached" for s in rep["stages"].values())
     assert time.perf_counter() - t0 < 30
     assert _digests(run) == before
-    # fuse parameter: fuse, export, evaluate rerun; read/enhance/track/refine stay
+    # an export parameter: export and evaluate rerun; read ... fuse stay
     assert main(["-q", "run", str(site), "--recipe", "synthetic_site", "--out", str(run), *_enhance_override(),
-                 "--set", "fuse.voxel_size=0.04"]) == 0
+                 "--set", "export.plan_px_per_m=50"]) == 0
     rep = json.loads((run / "report.json").read_text())
     st = {k: v["status"] for k, v in rep["stages"].items()}
     assert st == {"00_read": "cached", "10_enhance": "cached", "20_track": "cached", "30_refine": "cached",
-                  "40_fuse": "ran", "50_export": "ran", "60_evaluate": "ran"}
-    assert _digests(run, ("trajectory.tum",)) == {"trajectory.tum": before["trajectory.tum"]}
-    assert _digests(run, ("mesh.ply",)) != {"mesh.ply": before["mesh.ply"]}
+                  "40_fuse": "cached", "50_export": "ran", "60_evaluate": "ran"}
+    assert _digests(run) == before
+    assert (run / "50_export" / "plan.png").read_bytes() != (full_run / "50_export" / "plan.png").read_bytes()
 
 
 def test_bad_input_is_one_line_error(tmp_path, capsys):

@@ -97,7 +97,7 @@ def test_model_opens_in_pycolmap(rgbd_loop):
     assert cam.model_name == "PINHOLE" and cam.width == syn.data.intrinsics.width
     k = syn.data.intrinsics
     np.testing.assert_allclose(cam.params[2:], [k.cx, k.cy])  # principal point never refined
-    np.testing.assert_allclose(cam.params[:2], [k.fx, k.fy], rtol=0.005)  # focal refined, stays at the truth
+    np.testing.assert_allclose(cam.params[:2], [k.fx, k.fy])  # not refined by default
     names = {rec.image(i).name for i in rec.reg_image_ids()}
     assert names == {f"{f:06d}.grey.png" for f in syn.data.kf_frames}
     # keyframe poses in the model are the refined trajectory's at keyframes (world_from_cam <-> cam_from_world)
@@ -209,3 +209,24 @@ def test_speed_300_keyframes(tmp_path):
     t = time.perf_counter()
     refine_stage(RefineConfig(loop_closure=False), None, None, track, tmp_path / "out")
     assert time.perf_counter() - t < 10.0
+
+
+@pytest.mark.slow
+def test_redkitchen_tracked_and_refined(shared_data, tmp_path):
+    """Real RGB-D: the track stage's output on 150 kitchen frames, refined: ATE not above VO's, metric scale."""
+    from conftest import need_data
+
+    from lowlight_mapper.config import load_recipe
+    from lowlight_mapper.io.open import open_sequence
+    from lowlight_mapper.track.stage import track_stage
+
+    path = need_data(shared_data, "redkitchen_0000_0499")
+    recipe = load_recipe("sevenscenes", ["reader.stop=150"])
+    seq = open_sequence(path, recipe)
+    track_stage(recipe.track, seq, None, tmp_path / "20_track")
+    refine_stage(recipe.refine, seq, None, tmp_path / "20_track", tmp_path / "30_refine")
+    vo, _ = _ate(Trajectory.read_tum(tmp_path / "20_track" / "trajectory.tum"), seq.groundtruth)
+    ref, scale = _ate(Trajectory.read_tum(tmp_path / "30_refine" / "trajectory.tum"), seq.groundtruth)
+    assert ref <= vo * 1.0 + 1e-4
+    assert ref < 0.02
+    assert abs(scale - 1.0) < 0.05

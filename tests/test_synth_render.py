@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lowlight_mapper.geometry import Intrinsics, invert_pose
+from lowlight_mapper.geometry import Intrinsics
 from lowlight_mapper.synth.darken import DarkenParams
 from lowlight_mapper.synth.path import PathConfig, camera_rotation, robot_poses
 from lowlight_mapper.synth.render import CameraModel, DepthNoise, Renderer, d435_intrinsics
@@ -204,3 +204,21 @@ def test_site_config_validation():
         make_site(0, config=SiteConfig(size=(5.0, 5.0)))
     with pytest.raises(ValueError):
         make_site(0, moved_wall_offset_m=3.0)
+
+
+def test_lamp_flicker_modulates_lit_zone_only_when_enabled():
+    from dataclasses import replace
+
+    base = replace(SMALL, flicker=0.3)
+    s_on, s_off = make_site(0, config=base), make_site(0, config=SMALL)
+    K = d435_intrinsics(80, 60)
+    cam = CameraModel(sensor=DarkenParams(poisson=False, read_noise_e=0.0, vignetting=0.0))
+    ts, T, _ = robot_poses(s_on.loop_xy, 300, seed=0)
+    pose = T[0]  # in the lit bay
+    on = Renderer(s_on, K, cam, shadow_size=32)
+    off = Renderer(s_off, K, cam, shadow_size=32)
+    times = np.arange(12) / 30.0
+    m_on = np.array([on.radiance(pose, t)[0].mean() for t in times])
+    m_off = np.array([off.radiance(pose, t)[0].mean() for t in times])
+    assert np.ptp(m_off) == 0.0
+    assert np.ptp(m_on) / m_on.mean() > 0.1  # 100 Hz flicker sampled at 30 Hz beats visibly

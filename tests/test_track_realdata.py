@@ -27,9 +27,9 @@ def test_redkitchen_first_100_frames_ate(kitchen100):
     r = run_ours(frames, [f["grey"] for f in frames], seq.intrinsics, TrackConfig())
     ev = evaluate(r["poses"], frames)
     assert r["share"] == 1.0 and r["lost"] == 0 and r["segments"] == 1
-    # measured: ATE_BOUND_NOTE
-    assert ev["ate_sim3"] < ATE_SIM3_BOUND
-    assert ev["ate_se3"] < ATE_SE3_BOUND
+    # measured 6.7 mm (Sim3) and 9.5 mm (SE3); the bounds leave about 2x margin
+    assert ev["ate_sim3"] < 0.015
+    assert ev["ate_se3"] < 0.02
     assert 0.85 < ev["scale"] < 1.2
 
 
@@ -43,7 +43,8 @@ def test_redkitchen_dark_stretch_keeps_the_track(kitchen100):
     ev = evaluate(r["poses"], frames)
     assert r["share"] == 1.0 and r["segments"] == 1
     assert r["depth_carried"] >= 5
-    assert ev["ate_sim3"] < DARK_BOUND
+    assert ev["ate_sim3"] < 0.015  # measured 6.4 mm (SE3 14.7 mm), 21 frames carried by depth
+    assert ev["ate_se3"] < 0.03
 
 
 def test_cli_track_writes_a_run_folder(shared_data, tmp_path):

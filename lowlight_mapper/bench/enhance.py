@@ -165,6 +165,50 @@ def static_sequence(data, n: int = 10, index: int = 200, level: str = "dark", se
             for i in range(n)]
 
 
+CACHE_VERSION = 1  # bump when a metric or the data selection changes
+
+
+class _Cache:
+    """Per-method results in ``OUT/.enhance-cache/`` keyed by method, quick flag, code and weights digest.
+
+    The classic and published peers do not change between runs, so re-running the suite after new
+    UVLE-Net weights only measures UVLE-Net again. Delete the folder to measure everything afresh.
+    """
+
+    def __init__(self, out, quick: bool, weights):
+        import hashlib
+        from pathlib import Path
+
+        from ..enhance.uvle import shipped_weights_path
+
+        self.dir = Path(out) / ".enhance-cache" if out else None
+        wp = Path(weights) if weights else shipped_weights_path()
+        self.wdigest = hashlib.sha256(wp.read_bytes()).hexdigest()[:12] if wp.is_file() else "none"
+        self.quick = quick
+
+    def _path(self, method: str):
+        w = self.wdigest if method.startswith("uvle") else "-"
+        return self.dir / f"{method}-{'quick' if self.quick else 'full'}-v{CACHE_VERSION}-{w}.json"
+
+    def get(self, method: str):
+        import json
+
+        if self.dir is None or not self._path(method).is_file():
+            return None
+        log.info("bench enhance: %s from cache %s", method, self._path(method))
+        return json.loads(self._path(method).read_text())
+
+    def put(self, method: str, r: dict) -> None:
+        import json
+
+        if self.dir is None:
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        tmp = self._path(method).with_suffix(".tmp")
+        tmp.write_text(json.dumps(r))
+        tmp.replace(self._path(method))
+
+
 def run(args) -> list[Table]:
     from ..data import shared_data_dir
     from ..enhance.peers import peer_weights_dir
@@ -179,6 +223,9 @@ def run(args) -> list[Table]:
     weights = getattr(args, "weights", None)
     peers = peer_weights_dir(data) is not None
     methods = method_list(peers)
+    only = getattr(args, "methods", None)
+    if only:
+        methods = [m for m in methods if m in only]
     n_pairs = 10 if quick else 40
     n_photos = 24 if quick else None
     log.info("bench enhance: %s methods, %d kitchen pairs x %d levels, %s photos", len(methods), n_pairs, len(LEVELS),
@@ -197,28 +244,36 @@ def run(args) -> list[Table]:
                 "exposure err"])
     st = Table("Speed (ms/frame, batch 8, best of 2) and temporal stability (static dark scene, 10 noise draws)",
                ["method", "ms 640x480", "CPU ms 640x480", "ms 752x480", "CPU ms 752x480",
-                "fps 2 idle cores (2000/CPU ms)", "mean change (grey lv)", "low-pass change (grey lv)"])
+                "fps 2 idle cores (2000/CPU ms)", "mean change (grey lv)", "low-pass change (grey lv)",
+                "relative low-pass change"])
     results = {}
+    cache = _Cache(getattr(args, "out", None), quick, weights)
     for m in methods:
         t0 = time.time()
-        enh = make_enhancer(m, weights)
-        lvl = {lv: kitchen_eval(enh, pairs_geo, dark[lv]) for lv in LEVELS}
-        ph = photos_eval(enh, photos)
-        ms640 = speed(enh, (480, 640), repeats=1 if m in ("uvle-full", "zero-dce") else 2)
-        ms752 = speed(enh, (480, 752), repeats=1 if m in ("uvle-full", "zero-dce") else 2)
-        fl = flicker(enhance_all(enh, static))
+        r = cache.get(m)
+        if r is None:
+            enh = make_enhancer(m, weights)
+            slow = m in ("uvle-full", "zero-dce")
+            r = {"levels": {lv: kitchen_eval(enh, pairs_geo, dark[lv]) for lv in LEVELS},
+                 "photos": photos_eval(enh, photos),
+                 "ms640": speed(enh, (480, 640), repeats=1 if slow else 2),
+                 "ms752": speed(enh, (480, 752), repeats=1 if slow else 2),
+                 "flicker": flicker(enhance_all(enh, static))}
+            cache.put(m, r)
+        lvl, ph, ms640, ms752, fl = r["levels"], r["photos"], r["ms640"], r["ms752"], r["flicker"]
         results[m] = (lvl, ph)
         kt.add(m, *[lvl[lv]["confirmed"] for lv in LEVELS], *[lvl[lv]["share"] for lv in LEVELS],
                lvl["dark"]["corners_x_coverage"], lvl["dark"]["brightness"])
         pt.add(m, ph["corners"], ph["coverage"], ph["corners_x_coverage"], ph["repeatability"], ph["gradient"],
                ph["brightness"], ph["exposure_error"])
         st.add(m, ms640[0], ms640[1], ms752[0], ms752[1], 2000.0 / max(ms640[1], 1e-3), fl["mean_change"],
-               fl["lowpass_change"])
+               fl["lowpass_change"], fl["relative_change"])
         log.info("bench enhance: %s done in %.0f s", m, time.time() - t0)
-    # temporal smoothing variant
-    enh = make_enhancer("uvle", weights, temporal_smoothing=0.5)
-    fl = flicker(enhance_all(enh, static))
-    st.add("uvle (temporal_smoothing 0.5)", None, None, None, None, None, fl["mean_change"], fl["lowpass_change"])
+    if "uvle" in methods:  # temporal smoothing variant
+        enh = make_enhancer("uvle", weights, temporal_smoothing=0.5)
+        fl = flicker(enhance_all(enh, static))
+        st.add("uvle (temporal_smoothing 0.5)", None, None, None, None, None, fl["mean_change"],
+               fl["lowpass_change"], fl["relative_change"])
 
     if "uvle" in results and "uvle-full" in results:
         (fl_, fp_), (ul, up) = results["uvle"], results["uvle-full"]
@@ -227,7 +282,7 @@ def run(args) -> list[Table]:
                         + ", ".join(f"{lv} {rel(fl_[lv]['confirmed'], ul[lv]['confirmed']):+.1f} %" for lv in LEVELS)
                         + f"; photos corners x cov {rel(fp_['corners_x_coverage'], up['corners_x_coverage']):+.1f} %, "
                         f"repeatability {rel(fp_['repeatability'], up['repeatability']):+.1f} %.")
-    for lv in LEVELS:
+    for lv in LEVELS if "uvle" in results and len(results) > 2 else ():
         best_peer = max((m for m in results if not m.startswith("uvle")), key=lambda m: results[m][0][lv]["confirmed"])
         kt.notes.append(f"{lv}: best peer {best_peer} {results[best_peer][0][lv]['confirmed']:.1f} confirmed/pair; "
                         f"uvle {results['uvle'][0][lv]['confirmed']:.1f}.")
@@ -238,5 +293,6 @@ def run(args) -> list[Table]:
                     "upper bounds of the unloaded cost; CPU ms (process CPU time per frame) is the steadier figure. "
                     "Zero-DCE++ estimates its map at 1/8 (like uvle). Temporal stability: mean change = mean |difference "
                     "of mean brightness| of consecutive frames; low-pass change = mean |difference| of consecutive "
-                    "frames blurred with sigma 4 px (noise removed, brightness/illumination changes kept), grey levels.")
+                    "frames blurred with sigma 4 px (noise averaged out, brightness/illumination changes kept), grey levels; "
+                    "relative = low-pass change / mean brightness (a pure gain keeps it; above the raw value = added flicker).")
     return [kt, pt, st]

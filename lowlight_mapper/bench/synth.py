@@ -69,22 +69,29 @@ def run(args) -> list[Table]:
     ts, T, speed = robot_poses(site.loop_xy, 300, seed=0)
     idx = np.linspace(0, 299, n_speed).astype(int)
     r.render(T[0], ts[0])  # warm up
-    parts = {"ray cast": 0.0, "texture + lamps + shadows": 0.0, "sensor + response": 0.0, "depth errors": 0.0}
+    parts = {"ray cast (Open3D RaycastingScene)": 0.0, "texture + lamps + shadows": 0.0,
+             "optics + sensor noise + response": 0.0, "depth errors (D435 model)": 0.0}
+    import cv2
+
+    from ..synth.darken import encode, sensor
+
+    cam = r.camera
     for i in idx:
         a = time.perf_counter()
         r.cast(T[i])
         b = time.perf_counter()
         rad, z, hit, cosi = r.radiance(T[i], ts[i])
         c = time.perf_counter()
-        out = r.render(T[i], ts[i], index=int(i))  # full frame, to time the rest by difference
+        sig = (rad * (np.float32(cam.exposure) * r._falloff[:, None])).reshape(480, 640, 3)
+        sig = cv2.GaussianBlur(sig, (0, 0), cam.blur_sigma_px)
+        encode(sensor(sig, np.random.default_rng(int(i)), cam.sensor), cam.sensor)
         d = time.perf_counter()
-        dd = r.noisy_depth(z.reshape(480, 640), cosi.reshape(480, 640), np.random.default_rng(0))
+        r.noisy_depth(z.reshape(480, 640), cosi.reshape(480, 640), np.random.default_rng(0))
         e = time.perf_counter()
-        parts["ray cast"] += b - a
-        parts["texture + lamps + shadows"] += (c - b) - (b - a)
-        parts["depth errors"] += e - d
-        parts["sensor + response"] += (d - c) - (c - a) - (e - d)
-        del out, dd
+        parts["ray cast (Open3D RaycastingScene)"] += b - a
+        parts["texture + lamps + shadows"] += max((c - b) - (b - a), 0.0)
+        parts["optics + sensor noise + response"] += d - c
+        parts["depth errors (D435 model)"] += e - d
     tab = Table("synth: generation speed, 640x480 (ms per frame)", ["step", "ms/frame"],
                 notes=[f"Load average {load:.1f} on {os.cpu_count()} cores while measuring (the machine is shared): "
                        "figures are upper bounds of an idle machine's.",
@@ -99,6 +106,11 @@ def run(args) -> list[Table]:
             pass
         dt = time.perf_counter() - a
         tab.add(f"render_frames, {w} worker(s): frames/s", len(idx) / dt)
+    r_half = Renderer(site, d435_intrinsics(320, 240), atlas=r.atlas)
+    a = time.perf_counter()
+    for _ in render_frames(r_half, ts[idx], T[idx], workers=2):
+        pass
+    tab.add("render_frames 320x240, 2 workers: frames/s", len(idx) / (time.perf_counter() - a))
     tmp = Path(getattr(args, "out", "bench_results")) / ".synth_bench.bag"
     try:
         from ..synth.generate import generate
@@ -123,7 +135,7 @@ def run(args) -> list[Table]:
                        "recover at best. KLT survival: share of Shi-Tomasi corners tracked to the next frame "
                        "(21x21, 4 levels) with forward-backward error < 1 px."])
     dep = Table("synth: depth errors against the exact depth (RealSense D435 model)",
-                ["range", "valid share", "RMS error (mm)", "model k*z^2 (mm)"])
+                ["range", "valid share", "RMS error (mm)", "model RMS k*z^2 over the same pixels (mm)"])
     zbins = [(0.3, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 4.5), (4.5, 6.0), (6.0, 99.0)]
     zerr: dict = {b: [] for b in zbins}
     zval: dict = {b: [0, 0] for b in zbins}
@@ -152,7 +164,8 @@ def run(args) -> list[Table]:
                 zval[(lo, hi)][1] += int((m & (zn > 0)).sum())
                 mm = m & (zn > 0)
                 if mm.any():
-                    zerr[(lo, hi)].append((zn[mm] - zt[mm]).astype(np.float64))
+                    zerr[(lo, hi)].append(np.stack([(zn[mm] - zt[mm]).astype(np.float64),
+                                                    rr.depth_noise.k_per_m * zt[mm].astype(np.float64) ** 2]))
         cr, sr, cf, sf = [], [], [], []
         for (a0, a1), (b0, b1) in zip(raw, ref):
             c, s_ = _klt_stats([a0, a1])
@@ -164,13 +177,12 @@ def run(args) -> list[Table]:
         means_a = np.asarray(means)
         klt.add(seed, len(means), means_a.min(), float(np.median(means_a)), means_a.max(), int((means_a < 20).sum()),
                 float(np.median(cr)), float(np.mean(sr)), float(np.median(cf)), float(np.mean(sf)))
-    k = r.depth_noise.k_per_m
     for lo, hi in zbins:
-        e = np.concatenate(zerr[(lo, hi)]) if zerr[(lo, hi)] else np.zeros(0)
+        e = np.concatenate(zerr[(lo, hi)], axis=1) if zerr[(lo, hi)] else np.zeros((2, 0))
         tot, ok = zval[(lo, hi)]
-        zc = (lo + min(hi, 7.0)) / 2
         dep.add(f"{lo:g}-{hi:g} m" if hi < 99 else f">{lo:g} m", ok / tot if tot else float("nan"),
-                1000 * float(np.sqrt(np.mean(e**2))) if e.size else float("nan"), 1000 * k * zc**2)
+                1000 * float(np.sqrt(np.mean(e[0] ** 2))) if e.size else float("nan"),
+                1000 * float(np.sqrt(np.mean(e[1] ** 2))) if e.size else float("nan"))
     tables += [klt, dep]
 
     # ---- darken on the real kitchen ------------------------------------------------------------

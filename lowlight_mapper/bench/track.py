@@ -257,17 +257,20 @@ def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], f
 
 def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhancers=ENHANCERS,
               peers=("klt-lowq", "orb", "frame-to-frame", "open3d"), peer_enhancers=None,
-              sequences=("redkitchen-dark", "redkitchen-lit"), o3d_stride: int = 1) -> list[Table]:
+              sequences=("redkitchen-dark", "redkitchen-lit"), o3d_stride: int = 1, peer_seeds: int | None = None,
+              o3d_enhancers=None, speed: bool = True) -> list[Table]:
     from ..synth.darken import DarkenParams
     from ..track.config import TrackConfig
 
     tables = []
     acc = Table("Tracking accuracy (redkitchen; ATE after Sim(3) alignment, SE(3) beside it)", COLUMNS)
-    acc.notes.append(f"Seeded methods: median over {seeds} seeds, spread min-max. Open3D odometry is deterministic "
+    acc.notes.append(f"Seeded methods: median over {seeds} seeds (peers: {peer_seeds or seeds}), spread min-max. Open3D odometry is deterministic "
                      "(one run). ms/frame: tracker only, enhancement excluded; the 2-core machine was shared with other "
                      "jobs (load 2-6) while this ran, so speeds are pessimistic.")
     speed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
     peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
+    o3d_enhancers = peer_enhancers if o3d_enhancers is None else tuple(o3d_enhancers)
+    pseeds = seeds if peer_seeds is None else peer_seeds
     seq = kitchen_sequence(data_dir, n_frames, registered=True)
     intr = seq.intrinsics
     base = TrackConfig()
@@ -278,9 +281,15 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
         frames = load_frames(seq, params)
         log.info("%s: %d frames loaded in %.1f s", seq_name, len(frames), time.perf_counter() - t0)
         mean = float(np.mean([f["grey"].mean() for f in frames[-len(frames) // 3:]]))
+        yield_partial = getattr(run_suite, "partial", None)
         acc.notes.append(f"{seq_name}: {len(frames)} frames, mean grey of the last third {mean:.1f}/255.")
         for enh in (enhancers if dark else ("none",)):
-            greys, ems = enhance_frames(frames, enh)
+            try:
+                greys, ems = enhance_frames(frames, enh)
+            except Exception as e:  # an enhancer without weights in this build: say so, go on
+                acc.notes.append(f"{seq_name}: enhancer {enh} skipped ({type(e).__name__}: {e})")
+                log.warning("enhancer %s skipped: %s", enh, e)
+                continue
             if dark:
                 speed.add(enh, ems)
             runs = [run_ours(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
@@ -289,21 +298,24 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
                 continue
             for p in peers:
                 if p in ("klt-lowq", "orb"):
-                    runs = [run_ours(frames, greys, intr, replace(base, frontend=p, seed=s)) for s in range(seeds)]
+                    runs = [run_ours(frames, greys, intr, replace(base, frontend=p, seed=s)) for s in range(pseeds)]
                     _row(acc, seq_name, f"ours ({p} front end)", enh, runs, frames)
                 elif p == "frame-to-frame":
-                    runs = [run_frame_to_frame(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
+                    runs = [run_frame_to_frame(frames, greys, intr, replace(base, seed=s)) for s in range(pseeds)]
                     _row(acc, seq_name, "frame-to-frame KLT+PnP", enh, runs, frames)
-                elif p == "open3d":
+                elif p == "open3d" and (enh in o3d_enhancers or not dark):
                     sub = frames[::o3d_stride]
                     runs = [run_open3d_odometry(sub, greys[::o3d_stride], intr)]
                     _row(acc, seq_name, "Open3D RGB-D odometry" + (f" (every {o3d_stride}th)" if o3d_stride > 1 else ""),
                          enh, runs, sub)
             log.info("%s / %s done", seq_name, enh)
+            if yield_partial is not None:
+                yield_partial([acc])
     tables.append(acc)
     if speed.rows:
         tables.append(speed)
-    tables.append(speed_table(seq, intr))
+    if speed:
+        tables.append(speed_table(seq, intr))
     try:
         from ..synth import site  # noqa: F401  (the synthetic dark site, once the synth package has it)
     except ImportError:

@@ -116,7 +116,7 @@ def enhance_path(cfg: EnhanceConfig, src: str | Path, dst: str | Path, recipe=No
             shutil.rmtree(tmp, ignore_errors=True)
         kind = "photo folder"
     else:
-        dst = _enhance_recording(cfg, enh, src, dst, recipe, fmt, stats)
+        dst = _enhance_recording(cfg, enh, src, dst, recipe, fmt, stats, force)
         kind = "recording"
     n = len(stats["ms"])
     return {"kind": kind, "output": str(dst), "frames": n,
@@ -125,7 +125,7 @@ def enhance_path(cfg: EnhanceConfig, src: str | Path, dst: str | Path, recipe=No
             "ms_per_frame": float(np.mean(stats["ms"])) if n else float("nan")}
 
 
-def _enhance_recording(cfg, enh, src: Path, dst: Path, recipe, fmt, stats) -> Path:
+def _enhance_recording(cfg, enh, src: Path, dst: Path, recipe, fmt, stats, force: bool = False) -> Path:
     from ..io.base import Frame
     from ..io.open import open_sequence
     from ..io.write import write_sequence
@@ -150,24 +150,9 @@ def _enhance_recording(cfg, enh, src: Path, dst: Path, recipe, fmt, stats) -> Pa
                 yield Frame(f.index, f.timestamp, f.intrinsics, grey_u8=g, depth_m=f.depth_m,
                             world_from_cam_gt=f.world_from_cam_gt, meta=meta)
 
-    tmp = dst.with_name(f".{dst.stem}.tmp-{os.getpid()}{dst.suffix}")
-    if tmp.exists():
-        shutil.rmtree(tmp) if tmp.is_dir() else tmp.unlink()
-    try:
-        with seq:
-            written = write_sequence(progress(frames(), total=len(seq), desc=f"enhance ({cfg.method})"), tmp, fmt,
-                                     intrinsics=seq.intrinsics, rate_hz=seq.rate or 30.0,
-                                     depth_scale=seq.depth_scale or 0.001, groundtruth=seq.groundtruth,
-                                     gt_mesh=seq.gt_mesh_path, n_frames=len(seq))
-        written = Path(written) if written is not None else tmp
-        if dst.exists():
-            shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
-        # a bag writer may write sidecars (NAME.groundtruth.tum ...) beside the temp file
-        for side in tmp.parent.glob(f"{tmp.stem}.*"):
-            if side != tmp and side.is_file():
-                side.replace(dst.parent / (dst.stem + side.name[len(tmp.stem):]))
-        written.replace(dst)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink()
+    # write_sequence is atomic itself (temporary name, renamed when complete)
+    with seq:
+        write_sequence(progress(frames(), total=len(seq), desc=f"enhance ({cfg.method})"), dst, fmt,
+                       intrinsics=seq.intrinsics, rate_hz=seq.rate or 30.0, depth_scale=seq.depth_scale or 0.001,
+                       groundtruth=seq.groundtruth, gt_mesh=seq.gt_mesh_path, n_frames=len(seq), overwrite=force)
     return dst

@@ -221,13 +221,22 @@ def photo_metrics(enhanced: np.ndarray, threshold: float = CORNER_THRESHOLD, cel
 
 
 def flicker(frames: list[np.ndarray], blur_sigma: float = 4.0) -> dict:
-    """Frame-to-frame change of a static scene: mean |d mean brightness| and mean |d blurred image| (grey levels)."""
+    """Frame-to-frame change of a static scene under constant light.
+
+    ``mean_change``: mean |difference of mean brightness| of consecutive frames (grey levels);
+    ``lowpass_change``: mean |difference| of consecutive frames blurred with ``blur_sigma`` (grey
+    levels; sensor noise averaged out, illumination/brightness changes kept); ``relative_change``:
+    ``lowpass_change`` divided by the mean brightness (a pure gain leaves it unchanged, so an
+    enhancer adds flicker only if it raises this above the raw frames' value).
+    """
     import cv2
 
     if len(frames) < 2:
-        return {"mean_change": 0.0, "lowpass_change": 0.0}
+        return {"mean_change": 0.0, "lowpass_change": 0.0, "relative_change": 0.0}
     x = [_f32(f) * 255.0 for f in frames]
     means = np.array([f.mean() for f in x])
     lp = [cv2.GaussianBlur(f, (0, 0), blur_sigma) for f in x]
     lpc = np.mean([np.abs(lp[i] - lp[i - 1]).mean() for i in range(1, len(lp))])
-    return {"mean_change": float(np.abs(np.diff(means)).mean()), "lowpass_change": float(lpc)}
+    level = float(means.mean())
+    return {"mean_change": float(np.abs(np.diff(means)).mean()), "lowpass_change": float(lpc),
+            "relative_change": float(lpc / level) if level > 0 else 0.0}

@@ -22,7 +22,7 @@ class RefineConfig:
     rgbd_scale: str = "depth"  # RGB-D metric scale from: depth (virtual stereo residuals) | priors (VO positions) | both
     depth_sigma_rel: float = 0.01  # RGB-D: relative depth noise; weighs depth against reprojection (depth mode)
     prior_position_sigma_m: float = 0.05  # RGB-D: VO position prior std (priors mode; keeps metric scale)
-    refine_intrinsics: bool = True  # also refine fx, fy (never the principal point): assumed intrinsics are often off
+    refine_intrinsics: bool = False  # also refine fx, fy (never the principal point); helps long sequences with assumed intrinsics
     max_iterations: int = 100  # Ceres iterations per bundle adjustment
     ba_rounds: int = 2  # BA, drop outlier observations, BA again
     threads: int = -1  # Ceres threads (-1: all)

@@ -186,7 +186,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     # ---- 2. segments ---------------------------------------------------------------------------
     n_seg = len(data.segments)
     want_merge = cfg.enabled and (cfg.incremental == "always" or (cfg.incremental == "auto" and n_seg > 1))
-    load_grey = _grey_loader(frames)
+    load_grey = _grey_loader(frames, seq, data)
     depth_loader = _depth_loader(seq, data)
     if want_merge:
         from .incremental import merge_segments
@@ -244,7 +244,9 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                   "tracks_triangulated": int(st.points), "tracks_rejected": int(st.tracks_rejected),
                   "tracks_short": int(st.tracks_short),
                   "reproj_before_px": ba["reproj_before_px"], "reproj_after_px": ba["reproj_after_px"],
-                  "reproj_model_px": mean_reprojection_error(model_out), "ba": ba})
+                  "reproj_model_px": mean_reprojection_error(model_out), "ba": ba,
+                  "camera_in": data.intrinsics.to_dict(),
+                  "camera_out": {"model": "PINHOLE", "params_fx_fy_cx_cy": [float(v) for v in model_out.camera(1).params]}})
     # ---- 5. every frame ------------------------------------------------------------------------
     traj = _reanchor(data, kf_poses)
     if len(traj) == 0:
@@ -285,16 +287,27 @@ def _build_only(model: _Model, kf_poses):
     return rec, st, None
 
 
-def _grey_loader(frames):
-    if frames is None:
+def _grey_loader(frames, seq=None, data: TrackData | None = None):
+    """Keyframe grey images: the enhanced FrameStore, else the recording's own frames (random access)."""
+    if frames is not None:
+        def load(f: int):
+            return frames.grey(f) if f in frames else None
+
+        return load
+    if seq is None or not getattr(seq, "random_access", False):
         return None
+    intr = data.intrinsics if data is not None else None
 
-    def load(f: int):
-        if f not in frames:
+    def load_seq(f: int):
+        try:
+            g = seq[int(f)].grey_u8
+        except (IndexError, TypeError):
             return None
-        return frames.grey(f)
+        if intr is not None and g is not None and g.shape != (intr.height, intr.width):
+            return None
+        return g
 
-    return load
+    return load_seq
 
 
 def _depth_loader(seq, data: TrackData):

@@ -32,8 +32,9 @@ Default sensor parameters (:class:`DarkenParams`):
   ``vignetting`` (1 = full cos^4, 0 = none).
 
 Named darkness levels are exposure factors on the linear image; on the 7-Scenes kitchen (mean
-grey about 120/255 when lit) they give mean grey of roughly 60 (``dim``), 30 (``dark``) and
-15 (``very_dark``) — see ``docs/notes/synth.md`` for the measured figures.
+grey about 95/255 after the default vignetting at exposure 1) they give mean grey of about 31
+(``dim``, 0.12), 14 (``dark``, 0.035) and 6 (``very_dark``, 0.012): ``lowlight-mapper bench synth``
+measures them (``docs/notes/synth.md``).
 
 Depth and poses pass through unchanged; everything is deterministic given ``seed`` (each frame
 draws from ``numpy.random.default_rng([seed, frame_index])``, so frame i is the same whatever

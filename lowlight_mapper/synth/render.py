@@ -207,21 +207,32 @@ class Renderer:
             lx, ly, lz = (np.float32(c) for c in lamp.position)
             Lx, Ly, Lz = lx - px, ly - py, lz - pz
             d2 = Lx * Lx + Ly * Ly + Lz * Lz
-            inv = 1.0 / np.sqrt(d2)
-            w = np.maximum((nx * Lx + ny * Ly + nz * Lz) * inv, 0.0)
+            facing = nx * Lx + ny * Ly + nz * Lz
+            # only points facing the lamp, inside its range (and cone) get light: work on those
+            m = (facing > 0) & (d2 < np.float32(lamp.range_m**2)) & hit
             if lamp.cos_outer > -1:
                 ax, ay, az = (np.float32(c) for c in lamp.direction)
-                cs = -(Lx * ax + Ly * ay + Lz * az) * inv
+                cone = -(Lx * ax + Ly * ay + Lz * az)
+                m &= cone * cone > np.float32(lamp.cos_outer**2) * d2
+                m &= cone > 0 if lamp.cos_outer >= 0 else True
+            idx = np.flatnonzero(m)
+            if idx.size == 0:
+                continue
+            lxs, lys, lzs, d2s = Lx[idx], Ly[idx], Lz[idx], d2[idx]
+            inv = 1.0 / np.sqrt(d2s)
+            w = facing[idx] * inv
+            if lamp.cos_outer > -1:
+                cs = cone[idx] * inv
                 sp = np.clip((cs - np.float32(lamp.cos_outer)) * np.float32(1.0 / (lamp.cos_inner - lamp.cos_outer)),
                              0.0, 1.0)
                 w *= sp * sp
-            win = np.clip(1.0 - (d2 * np.float32(1.0 / lamp.range_m**2)) ** 2, 0.0, 1.0)
-            w *= win * win / d2
+            win = np.clip(1.0 - (d2s * np.float32(1.0 / lamp.range_m**2)) ** 2, 0.0, 1.0)
+            w *= win * win / d2s
             if self._shadow is not None:
-                w *= self._unshadowed(k, Lx, Ly, Lz, d2 * inv)
+                w *= self._unshadowed(k, lxs, lys, lzs, d2s * inv)
             g = 1.0 + fl * np.sin(2 * np.pi * 100.0 * time_s + lamp.flicker_phase) if fl else 1.0
             for c in range(3):
-                E[c] += w * np.float32(lamp.intensity[c] * g)
+                E[c, idx] += w * np.float32(lamp.intensity[c] * g)
         rad = albedo * (E.T * np.float32(1 / np.pi))
         rad[~hit] = self.camera.sky
         return rad, z, hit, cos_view
