@@ -83,3 +83,26 @@ def test_bad_recipe_fails_before_the_cluster_starts(tmp_path, fake_env):
     with pytest.raises(ConfigError, match="unknown key"):
         run_batch([good], None, tmp_path / "b", overrides=["fuse.nope=1"])
     assert not (tmp_path / "b" / "good").exists()
+
+
+@pytest.mark.slow
+def test_batch_cli_real_pipeline(tmp_path, capsys):
+    """`lowlight-mapper batch` on a real synthetic bag and a truncated copy of it."""
+    from lowlight_mapper.cli import main
+    from lowlight_mapper.synth.generate import generate
+
+    good = generate(tmp_path / "in" / "site.bag", frames=30, seed=2, fmt="bag", width=320, height=240)
+    broken = tmp_path / "in" / "cut.bag"
+    data = good.read_bytes()
+    broken.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "batch"
+    rc = main(["-q", "batch", str(good), str(broken), "--recipe", "synthetic_site", "--out", str(out),
+               "--workers", "2", "--set", "refine.threads=1"])
+    text = capsys.readouterr().out
+    assert rc == 1 and "1 of 2 mapped" in text and "FAILED  cut" in text
+    rows = list(csv.DictReader((out / "summary.csv").read_text().splitlines()))
+    by = {r["name"]: r for r in rows}
+    assert by["site"]["status"] == "ok" and int(by["site"]["frames"]) == 30
+    assert float(by["site"]["ate_rmse_m"]) < 0.05 and float(by["site"]["mesh_mb"]) > 0
+    assert by["cut"]["status"] == "failed" and "cut.bag" in by["cut"]["error"]
+    assert (out / "site" / "report.html").is_file() and (out / "site" / "mesh.ply").is_file()

@@ -94,3 +94,25 @@ def test_cli_eval_mesh_json_and_errors(meshes, tmp_path, capsys):
     assert main(["eval-mesh", str(meshes / "same.ply"), str(meshes / "gt.ply"), "--crop", "observed"]) == 1
     err = capsys.readouterr().err
     assert err.count("error:") == 3 and "Traceback" not in err
+
+
+def test_trajectory_alignment_brings_mesh_into_gt_frame(meshes, tmp_path):
+    """A reconstruction in the tracker's own world frame: the camera paths give the SE(3) to GT."""
+    import open3d as o3d
+
+    from lowlight_mapper.evaluate.mesh import trajectory_alignment
+    from lowlight_mapper.fuse.scene import orbit_poses
+    from lowlight_mapper.geometry import Trajectory, make_pose, so3_exp
+
+    gt_poses = orbit_poses(30)
+    W = make_pose(so3_exp([0.3, 0.2, -1.0]), [1.0, 2.0, -0.5])  # estimate_from_gt
+    est = Trajectory(np.arange(30) / 30, np.einsum("ij,njk->nik", W, gt_poses))
+    ref = Trajectory(np.arange(30) / 30, gt_poses)
+    T, info = trajectory_alignment(est, ref)
+    assert np.allclose(T @ W, np.eye(4), atol=1e-6) and info["rmse_m"] < 1e-6
+    m = room_mesh()
+    m.transform(W)
+    o3d.io.write_triangle_mesh(str(tmp_path / "est.ply"), m)
+    bad = evaluate_mesh(tmp_path / "est.ply", meshes / "gt.ply", samples=20000)
+    good = evaluate_mesh(tmp_path / "est.ply", meshes / "gt.ply", samples=20000, init_transform=T)
+    assert bad["fscore"] < 0.3 and good["fscore"] == pytest.approx(1.0, abs=1e-3)

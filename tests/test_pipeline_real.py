@@ -100,9 +100,9 @@ def test_full_run_outputs_and_accuracy(full_run, site):
     assert all(s["status"] == "ran" and s["seconds"] > 0 for s in rep["stages"].values())
     m = rep["metrics"]
     # a few centimetres on a 1.3-second, ~1 m path at 320x240; the fused mesh mostly on the true surface
-    assert m["ate_rmse_m"] < 0.05, m["ate_rmse_m"]
+    assert m["ate_rmse_m"] < 0.03, m["ate_rmse_m"]  # measured 0.007
     assert m["pose_coverage"] > 0.9
-    assert m["precision"] > 0.6 and m["fscore"] > 0.4, (m["precision"], m["fscore"])
+    assert m["precision"] > 0.75 and m["fscore"] > 0.6, (m["precision"], m["fscore"])  # measured 0.94, 0.83
     # the resolved recipe reloads to the same recipe; the log has every stage
     from lowlight_mapper.config import load_recipe
 

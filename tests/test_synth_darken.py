@@ -114,7 +114,7 @@ def test_darken_redkitchen_keeps_ground_truth(shared_data, tmp_path):
     from lowlight_mapper.synth.darken import darken_sequence
 
     src = need_data(shared_data, "redkitchen_0000_0499")
-    recipe = load_recipe(None, ["reader.stop=6"])
+    recipe = load_recipe(None, ["reader.stop=4"])
     out = tmp_path / "dark_kitchen"
     with open_sequence(src, recipe) as seq:
         n = len(seq)
@@ -132,12 +132,15 @@ def test_darken_redkitchen_keeps_ground_truth(shared_data, tmp_path):
             assert dark[n - 1].grey_u8.mean() < dark[0].grey_u8.mean()
     exp = np.loadtxt(out / "exposure.csv", delimiter=",", skiprows=1)
     assert exp.shape == (n, 3) and exp[0, 2] > exp[-1, 2]
-    # same seed, same output
-    out2 = tmp_path / "dark_kitchen2"
-    with open_sequence(src, recipe) as seq:
-        darken_sequence(seq, out2, DarkenParams(schedule="dim-to-dark", seed=4))
-    with open_sequence(out) as d1, open_sequence(out2) as d2:
-        np.testing.assert_array_equal(d1[3].color_u8, d2[3].color_u8)
+    # frame i is darken_frame with default_rng([seed, i]) at the scheduled exposure: reproducible alone
+    from lowlight_mapper.synth.darken import falloff_map
+
+    params = DarkenParams(schedule="dim-to-dark", seed=4)
+    with open_sequence(src, recipe) as seq, open_sequence(out) as dark:
+        f = seq[2]
+        fall = falloff_map(f.color_u8.shape[0], f.color_u8.shape[1], params, f.intrinsics.fx)
+        again = darken_frame(f.color_u8, exp[2, 2], np.random.default_rng([4, 2]), params, falloff=fall)
+        np.testing.assert_array_equal(dark[2].color_u8, again)
     # never into the input
     with open_sequence(src, recipe) as seq:
         with pytest.raises(InputError):

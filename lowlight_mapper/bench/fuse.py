@@ -165,7 +165,8 @@ def accuracy_table(args, work: Path, rec_a: Path | None, rec_b: Path | None) -> 
     from ..io.open import open_sequence
 
     t = Table("Mesh accuracy on the synthetic site (fused at 2 cm, GT cropped to what the cameras saw)",
-              ["poses", "frames", "F@2cm", "F@5cm", "precision@2cm", "recall@2cm", "accuracy cm", "completeness cm"])
+              ["poses", "GT crop", "frames", "F@2cm", "F@5cm", "precision@2cm", "recall@2cm", "accuracy cm",
+               "completeness cm"])
     c = Table("Progress monitoring: site wall moved 10 cm between two visits (compare, threshold 5 cm)",
               ["changed regions", "top region m^2", "top region mean shift cm", "top region centre",
                "true wall centre", "added m^2", "removed m^2"])
@@ -186,13 +187,18 @@ def accuracy_table(args, work: Path, rec_a: Path | None, rec_b: Path | None) -> 
     if gt is None:
         t.notes.append("synthetic recording without gt_mesh: skipped")
         return [t, c]
-    row = []
-    for thr in (0.02, 0.05):
-        r = evaluate_mesh(mesh_a, gt, threshold=thr, samples=200000, crop="observed", trajectory=seq_a.groundtruth,
-                          intrinsics=seq_a.intrinsics, depth_max=4.0)
-        row.append(r)
-    t.add("ground truth", len(seq_a), row[0]["fscore"], row[1]["fscore"], row[0]["precision"], row[0]["recall"],
-          100 * row[0]["accuracy_m"], 100 * row[0]["completeness_m"])
+    wt = int(FuseConfig().weight_threshold)
+    for mv in (1, wt):
+        row = []
+        for thr in (0.02, 0.05):
+            r = evaluate_mesh(mesh_a, gt, threshold=thr, samples=200000, crop="observed", trajectory=seq_a.groundtruth,
+                              intrinsics=seq_a.intrinsics, depth_max=4.0, min_views=mv)
+            row.append(r)
+        t.add("ground truth", f"observed, >= {mv} view{'s' if mv > 1 else ''}", len(seq_a), row[0]["fscore"],
+              row[1]["fscore"], row[0]["precision"], row[0]["recall"], 100 * row[0]["accuracy_m"],
+              100 * row[0]["completeness_m"])
+    t.notes.append(f"'>= {wt} views' keeps GT surface seen by at least as many cameras as the fusion needs to keep "
+                   f"a surface (fuse.weight_threshold = {wt}); '>= 1 view' also counts surface glimpsed once.")
     t.notes.append("Pipeline poses: run `lowlight-mapper run` on the recording and `lowlight-mapper eval-mesh "
                    "RUN/40_fuse/mesh.ply GT --icp --crop observed`; not run here (the pipeline is benchmarked by "
                    "`bench pipeline`).")

@@ -15,7 +15,8 @@ Systems, all in the same invocation, each run in its own child process (``python
 lowlight_mapper.bench.pipeline SPEC``) so that its peak resident memory (``ru_maxrss``) is its own:
 
 * ``ours (ENHANCER)``: :func:`lowlight_mapper.pipeline.run_pipeline` with ``enhance.method`` set to
-  UVLE-Net (``uvle``), its fast path (``uvle-fast``), each classic enhancer and ``none``;
+  UVLE-Net at full resolution (``uvle-full``), its fast path (``uvle-fast``, what the recipes' ``uvle``
+  runs), each classic enhancer and ``none``;
 * ``ours (orb front end)``: the same with ``track.frontend=orb``;
 * ``Open3D RGB-D odometry``: ``open3d.pipelines.odometry.compute_rgbd_odometry`` (hybrid term) chained
   frame to frame on the raw frames (as ``bench track`` does, but streamed), then fused by the same
@@ -94,7 +95,8 @@ class SystemSpec:
 
 def default_systems(quick: bool) -> list[SystemSpec]:
     """Ours under UVLE-Net, its fast path, the classic enhancers, none; ORB front end; Open3D; COLMAP."""
-    enh = ["uvle", "uvle-fast", "clahe", "none"] if quick else ["uvle", "uvle-fast", *CLASSIC_ENHANCERS, "none"]
+    # uvle-full: UVLE-Net at full resolution; uvle-fast (= the recipes' "uvle"): maps estimated at 1/8, upsampled
+    enh = ["uvle-full", "uvle-fast", "clahe", "none"] if quick else ["uvle-full", "uvle-fast", *CLASSIC_ENHANCERS, "none"]
     # --quick: on lit sequences only the enhancer-free run and the fast path
     out = [SystemSpec(f"ours ({e})", "ours", [f"enhance.method={e}"], on_lit=not quick or e in ("uvle-fast", "none"))
            for e in enh]
@@ -559,7 +561,7 @@ def targets_table(records: list[dict], mem_records: list[dict]) -> Table:
     t = Table("Targets", ["target", "sequence", "ours", "measured", "needed", "met"])
     agg = [(r, r.get("aggregate") or aggregate(r)) for r in records]
     for r, g in agg:
-        if r["kind"] != "ours" or r["system"] not in ("ours (uvle)", "ours (uvle-fast)") or g.get("rt_ratio") is None:
+        if r["kind"] != "ours" or r["system"] not in ("ours (uvle-full)", "ours (uvle-fast)") or g.get("rt_ratio") is None:
             continue
         if g.get("fuse_ms") is None:
             continue  # no depth, no fusion: not the end-to-end target
@@ -574,7 +576,7 @@ def targets_table(records: list[dict], mem_records: list[dict]) -> Table:
         col = next((g for s, g in systems.items() if s.startswith("COLMAP")), None)
         if not dark or col is None or col.get("e2e_ms") is None:
             continue
-        for ours_name in ("ours (uvle)", "ours (uvle-fast)"):
+        for ours_name in ("ours (uvle-full)", "ours (uvle-fast)"):
             g = systems.get(ours_name)
             if g is None or g.get("e2e_ms") is None:
                 continue

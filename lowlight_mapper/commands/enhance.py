@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
+from ..enhance.config import METHODS  # a dataclass module: light
 from .common import add_recipe_args
-
-METHODS = ["uvle", "uvle-fast", "uvle-full", "msrcr", "lime", "clahe", "gamma", "auto-gamma", "none",
-           "zero-dce", "zero-dce-pp"]
-PHOTO_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 
 
 def register(sub) -> None:

@@ -18,6 +18,10 @@ def register(sub) -> None:
     p.add_argument("--intrinsics", default=None, help="intrinsics JSON (Intrinsics.to_dict, e.g. RUN/20_track/intrinsics.json)")
     p.add_argument("--depth-max", type=float, default=4.0, help="camera range for --crop observed (default 4 m)")
     p.add_argument("--min-views", type=int, default=1, help="--crop observed: GT must be seen by this many cameras")
+    p.add_argument("--align-trajectory", nargs=2, metavar=("EST_TUM", "GT_TUM"), default=None,
+                   help="first move MESH by the SE(3) that aligns EST_TUM (its camera path) onto GT_TUM "
+                        "(e.g. RUN/30_refine/trajectory.tum and the recording's groundtruth); --trajectory is then "
+                        "taken in MESH's frame")
     p.add_argument("--samples", type=int, default=200000, help="points sampled per surface (default 200000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="also write the metrics as JSON here")
@@ -44,12 +48,22 @@ def run(args) -> int:
             intr = Intrinsics.from_dict(json.loads(ip.read_text()))
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(ip, f"not an intrinsics JSON ({e})") from None
+    init = None
+    if args.align_trajectory:
+        from ..evaluate.mesh import trajectory_alignment
+
+        est, ref = (Trajectory.read_tum(p) for p in args.align_trajectory)
+        try:
+            init, ainfo = trajectory_alignment(est, ref)
+        except ValueError as e:
+            raise InputError(args.align_trajectory[0], str(e)) from None
+        print(f"trajectory alignment: {ainfo['pairs']} pose pairs, rmse {100 * ainfo['rmse_m']:.2f} cm")
     if args.threshold <= 0 or args.samples < 100:
         raise ConfigError("--threshold must be > 0 and --samples >= 100")
     try:
         r = evaluate_mesh(args.mesh, args.gt_mesh, threshold=args.threshold, samples=args.samples, icp=args.icp,
                           crop=args.crop, trajectory=traj, intrinsics=intr, depth_max=args.depth_max, seed=args.seed,
-                          min_views=args.min_views)
+                          min_views=args.min_views, init_transform=init)
     except ValueError as e:
         raise InputError(args.mesh, str(e)) from None
     t = r["threshold_m"]

@@ -29,12 +29,10 @@ import time
 
 import numpy as np
 
-from .config import EnhanceConfig
+from .config import METHODS, EnhanceConfig  # noqa: F401  (METHODS re-exported)
 
 log = logging.getLogger(__name__)
 
-METHODS = ("uvle", "uvle-fast", "uvle-full", "msrcr", "lime", "clahe", "gamma", "auto-gamma", "none",
-           "zero-dce", "zero-dce-pp")
 GAIN_EPS = 2.0 / 255.0
 
 
@@ -307,8 +305,6 @@ def get_enhancer(cfg: EnhanceConfig) -> Enhancer:
     except ValueError as e:
         raise ConfigError(f"enhance: {e}") from None
     m = cfg.method
-    if m not in METHODS:
-        raise ConfigError(f"enhance.method: unknown method {m!r} (known: {', '.join(METHODS)})")
     if m in ("uvle", "uvle-fast"):
         return UVLEEnhancer(cfg)
     if m == "uvle-full":

@@ -6,11 +6,17 @@ from dataclasses import dataclass
 from typing import Optional
 
 
+METHODS = ("uvle", "uvle-fast", "uvle-full", "msrcr", "lime", "clahe", "gamma", "auto-gamma", "none",
+           "zero-dce", "zero-dce-pp")
+
+
 @dataclass(frozen=True)
 class EnhanceConfig:
     """Low-light enhancement of every frame before tracking and fusion."""
 
-    method: str = "uvle"  # uvle | uvle-fast | msrcr | lime | clahe | gamma | auto-gamma | none | zero-dce | zero-dce-pp
+    # uvle (= uvle-fast: UVLE-Net, maps at 1/downscale, real time) | uvle-full (maps at full resolution)
+    # | msrcr | lime | clahe | gamma | auto-gamma | none | zero-dce | zero-dce-pp (published weights)
+    method: str = "uvle"
     iterations: int = 5  # UVLE-Net: number n of reflectance maps applied (0..8)
     downscale: int = 8  # uvle-fast: estimate the maps at 1/downscale and upsample them
     weights: Optional[str] = None  # UVLE-Net weights file; null = the shipped weights
@@ -23,6 +29,14 @@ class EnhanceConfig:
     device: str = "auto"  # auto | cpu | cuda
 
     def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.update not in ("bounded", "log"):
+            raise ValueError(f"update must be bounded or log, got {self.update!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0 <= self.iterations <= 8:
             raise ValueError(f"iterations must be in 0..8, got {self.iterations}")
         if self.downscale < 1:

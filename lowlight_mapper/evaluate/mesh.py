@@ -105,6 +105,23 @@ def icp_align(source_pts: np.ndarray, target_pts: np.ndarray, threshold: float, 
     return T, info
 
 
+def trajectory_alignment(estimate, reference, max_dt: float = 0.02) -> tuple[np.ndarray, dict]:
+    """SE(3) (Umeyama, no scale) taking an estimated trajectory onto a reference one (associated by time).
+
+    Used to bring a reconstruction from the tracker's world frame into the GT mesh's frame before
+    ICP. Returns (4x4 gt_from_estimate, info).
+    """
+    from ..geometry import associate_timestamps, umeyama
+
+    ia, ib = associate_timestamps(estimate.timestamps, reference.timestamps, max_diff=max_dt)
+    if len(ia) < 3:
+        raise ValueError(f"only {len(ia)} poses of the two trajectories share a timestamp (max_dt {max_dt} s)")
+    sim = umeyama(estimate.positions_xyz[ia], reference.positions_xyz[ib], with_scale=False)
+    T = sim.matrix()
+    res = reference.positions_xyz[ib] - (estimate.positions_xyz[ia] @ sim.R.T + sim.t)
+    return T, {"pairs": int(len(ia)), "rmse_m": float(np.sqrt((res ** 2).sum(1).mean()))}
+
+
 def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intrinsics, depth_min: float = 0.1,
                   depth_max: float = 4.0, tol: float = 0.03, max_views: int = 150, min_views: int = 1) -> np.ndarray:
     """Which ``points`` (on ``gt_mesh``) at least ``min_views`` of the cameras (at most ``max_views``
@@ -194,17 +211,23 @@ def surface_metrics(rec_pts: np.ndarray, gt_pts: np.ndarray, threshold: float, r
 
 def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 0.02, samples: int = 200000,
                   icp: bool = False, crop: str = "none", trajectory=None, intrinsics=None,
-                  depth_max: float = 4.0, seed: int = 0, min_views: int = 1) -> dict:
+                  depth_max: float = 4.0, seed: int = 0, min_views: int = 1,
+                  init_transform: np.ndarray | None = None) -> dict:
     """Evaluate a reconstructed mesh (or point cloud) against a GT mesh; returns a JSON-able dict.
 
     ``crop="observed"`` needs ``trajectory`` (a :class:`~lowlight_mapper.geometry.Trajectory` in
-    the GT frame, after any alignment) and ``intrinsics``.
+    the GT frame, after any alignment) and ``intrinsics``. ``init_transform`` (4x4, e.g. from
+    :func:`trajectory_alignment`) maps the reconstruction into the GT frame before ICP; the
+    trajectory for ``"observed"`` is then taken to be in the reconstruction's frame and moved too.
     """
     if threshold <= 0:
         raise ValueError(f"threshold must be > 0, got {threshold}")
     if crop not in CROPS:
         raise ValueError(f"crop must be one of {CROPS}, got {crop!r}")
     rec_pts, rec_mesh = load_surface(rec_path, samples, seed)
+    T0 = np.eye(4) if init_transform is None else np.asarray(init_transform, dtype=np.float64)
+    if init_transform is not None:
+        rec_pts = rec_pts @ T0[:3, :3].T + T0[:3, 3]
     gt_pts, gt_mesh = load_surface(gt_path, samples, seed + 1)
     if crop != "none" and gt_mesh is not None:
         # a partial scan of a big GT: sample GT more densely so ~``samples`` land near the scan
@@ -222,9 +245,13 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
             log.info("GT sampled with %d points, %d near the reconstruction", n_try, k)
     out: dict = {"reconstruction": str(rec_path), "ground_truth": str(gt_path), "crop": crop, "icp": None,
                  "samples": samples, "seed": seed}
+    T = T0
+    if init_transform is not None:
+        out["init_transform"] = T0.round(6).tolist()
     if icp:
-        T, info = icp_align(rec_pts, gt_pts, threshold)
-        rec_pts = rec_pts @ T[:3, :3].T + T[:3, 3]
+        T_icp, info = icp_align(rec_pts, gt_pts, threshold)
+        rec_pts = rec_pts @ T_icp[:3, :3].T + T_icp[:3, 3]
+        T = T_icp @ T0
         out["icp"] = info
         log.info("ICP: fitness %.3f, rmse %.4f m", info["fitness"], info["inlier_rmse"])
     n_gt = len(gt_pts)
@@ -239,7 +266,7 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
         if gt_mesh is None:
             raise ValueError("crop='observed' needs GT as a mesh (ray-cast visibility)")
         wfc = trajectory.world_from_cam
-        if icp:  # cameras live in the reconstruction frame: move them with it
+        if icp or init_transform is not None:  # cameras live in the reconstruction frame: move them with it
             wfc = np.einsum("ij,njk->nik", T, wfc)
         gt_pts = gt_pts[observed_mask(gt_mesh, gt_pts, wfc, intrinsics, depth_max=depth_max, tol=max(threshold, 0.02),
                                       min_views=min_views)]
@@ -247,6 +274,7 @@ def evaluate_mesh(rec_path: str | Path, gt_path: str | Path, threshold: float = 
     if len(gt_pts) == 0:
         raise ValueError(f"no ground-truth samples left after crop={crop!r}: are the meshes in the same frame?")
     out["gt_kept_fraction"] = round(len(gt_pts) / n_gt, 4)
-    out.update(surface_metrics(rec_pts, gt_pts, threshold, rec_mesh, gt_mesh, T if icp else None))
+    moved = icp or init_transform is not None
+    out.update(surface_metrics(rec_pts, gt_pts, threshold, rec_mesh, gt_mesh, T if moved else None))
     out["distance"] = "point-to-mesh" if gt_mesh is not None else "point-to-point"
     return out

@@ -516,8 +516,8 @@ def bundle_adjust(rec, cfg: RefineConfig, priors: dict[int, np.ndarray] | None =
         out["removed_observations"] += removed
         out["rounds"].append({"termination": str(summary.termination_type).split(".")[-1],
                               "reproj_px": mean_reprojection_error(rec), "removed": removed})
-        if removed == 0:
-            break
+        if removed <= 0.002 * max(1, out.get("observations", 0) or rec.compute_num_observations()):
+            break  # (almost) nothing dropped: another round would not move anything
     out["reproj_after_px"] = mean_reprojection_error(rec)
     out["pose_priors"] = use_priors
     log.info("bundle adjustment: reprojection %.3f -> %.3f px, %d observations dropped",

@@ -41,7 +41,7 @@ def _sim3_poses(P: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.nda
 
 
 def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, load_grey, depth_loader,
-                   work_dir: Path | None = None) -> tuple[np.ndarray, dict, list[Loop]]:
+                   work_dir: Path | None = None, feature_cache: dict | None = None) -> tuple[np.ndarray, dict, list[Loop]]:
     """(keyframe poses in one frame, numbers for stats.json, cross-segment loops)."""
     segs, counts = np.unique(data.kf_segment, return_counts=True)
     info = {"segments_merged": 0, "segments_unconnected": 0, "merge_method": "loops"}
@@ -56,7 +56,8 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
 
         xyz, per_kf = _points_per_kf(rec, data.num_keyframes)
         depth_at = SparseDepth(data.intrinsics, poses, xyz, per_kf, depth_loader=depth_loader)
-        found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, poses, load_grey, depth_at, cfg)
+        found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, poses, load_grey, depth_at, cfg,
+                             cache=feature_cache)
         loops = [lp for lp in found if data.kf_segment[lp.kf_a] != data.kf_segment[lp.kf_b]]
         for lp in loops:
             lp.depth_is_measured = depth_loader is not None

@@ -128,15 +128,23 @@ def detect_loops(
     depth_at: SparseDepth,
     cfg: RefineConfig,
     seed: int = 0,
+    cache: dict | None = None,
 ) -> list[Loop]:
-    """Find and verify revisits (see the module docstring). ``load_grey(frame_index) -> (H, W) uint8 or None``."""
+    """Find and verify revisits (see the module docstring). ``load_grey(frame_index) -> (H, W) uint8 or None``.
+
+    ``cache`` (a dict kept by the caller) holds the keyframes' features between calls.
+    """
     import cv2
 
     K = len(kf_frames)
+    cache = {} if cache is None else cache
     feats: list[_KfFeatures | None] = []
     for f in kf_frames:
-        g = load_grey(int(f))
-        feats.append(None if g is None else _features(g, cfg.loop_features))
+        f = int(f)
+        if f not in cache:
+            g = load_grey(f)
+            cache[f] = None if g is None else _features(g, cfg.loop_features)
+        feats.append(cache[f])
     have = np.array([f is not None for f in feats])
     if have.sum() < 2:
         log.info("loop closure: no keyframe images, skipped")
@@ -162,7 +170,10 @@ def detect_loops(
         for a in best:
             if sim[b, a] < 0.5 * ref:
                 continue
-            loop = _verify(intr, Kcv, int(a), b, feats[a], feats[b], depth_at, cfg, float(sim[b, a]))
+            key = ("matches", int(kf_frames[a]), int(kf_frames[b]))
+            if key not in cache:
+                cache[key] = _match(feats[a].desc, feats[b].desc)
+            loop = _verify(intr, Kcv, int(a), b, feats[a], feats[b], depth_at, cfg, float(sim[b, a]), cache[key])
             if loop is not None:
                 loops.append(loop)
                 accepted += 1
@@ -172,10 +183,10 @@ def detect_loops(
     return loops
 
 
-def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: RefineConfig, similarity: float):
+def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: RefineConfig, similarity: float,
+            m: np.ndarray):
     import cv2
 
-    m = _match(fa.desc, fb.desc)
     if len(m) < cfg.loop_min_inliers:
         return None
     pa, pb = fa.kps[m[:, 0]], fb.kps[m[:, 1]]

@@ -188,12 +188,13 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     want_merge = cfg.enabled and (cfg.incremental == "always" or (cfg.incremental == "auto" and n_seg > 1))
     load_grey = _grey_loader(frames, seq, data)
     depth_loader = _depth_loader(seq, data)
+    feat_cache: dict = {}  # keyframe ORB features, shared by segment merging and loop closure
     if want_merge:
         from .incremental import merge_segments
 
         t = time.perf_counter()
         kf_poses, merge_info, seg_loops = merge_segments(cfg, data, kf_poses, load_grey, depth_loader,
-                                                         work_dir=out_dir / ".incremental")
+                                                         work_dir=out_dir / ".incremental", feature_cache=feat_cache)
         shutil.rmtree(out_dir / ".incremental", ignore_errors=True)
         stats.update(merge_info)
         loops_all += seg_loops
@@ -214,7 +215,8 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             t = time.perf_counter()
             xyz, per_kf = _points_per_kf(rec, K)
             depth_at = SparseDepth(data.intrinsics, kf_poses, xyz, per_kf, depth_loader=depth_loader)
-            found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, kf_poses, load_grey, depth_at, cfg)
+            found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, kf_poses, load_grey, depth_at, cfg,
+                                 cache=feat_cache)
             measured = depth_loader is not None
             for lp in found:
                 lp.depth_is_measured = measured
