@@ -393,6 +393,7 @@ def run_pipeline(
     overrides: list[str] | None = None,
     stages: list[Stage] | None = None,
     report: bool = True,
+    dry_run: bool = False,
 ) -> dict:
     """Run (or resume) the pipeline on one recording; returns the summary written to ``report.json``.
 
@@ -407,6 +408,8 @@ def run_pipeline(
         overrides: ``key=value`` strings applied to the recipe (``--set``).
         stages: the stage list (default :data:`STAGES`; tests pass their own).
         report: write ``report.json`` / ``report.html`` at the end.
+        dry_run: run nothing, write nothing but the run folder; return ``{"plan": [{stage, status, why}]}``
+            saying which stages would run and why (changed keys of the recipe, code version, inputs).
     """
     from .config import dump_recipe
 
@@ -433,13 +436,16 @@ def run_pipeline(
 
     run = RunDir(root)
     t_start = time.perf_counter()
+    plan: list[dict] = []
     with run.lock():
-        atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
+        if not dry_run:
+            atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
         digests = recording_digest(recording)
         from . import __version__
 
-        run.set_meta(recording=str(recording.resolve()), recipe=rec.name, lowlight_mapper=__version__,
-                     started=time.strftime("%Y-%m-%dT%H:%M:%S"), recording_digest=digests["recording"])
+        if not dry_run:
+            run.set_meta(recording=str(recording.resolve()), recipe=rec.name, lowlight_mapper=__version__,
+                         started=time.strftime("%Y-%m-%dT%H:%M:%S"), recording_digest=digests["recording"])
         ctx = StageContext(recording, rec, run)
         results: dict[str, StageResult] = {}
         not_applicable: dict[str, str] = {}
@@ -449,7 +455,10 @@ def run_pipeline(
                 if why:
                     log.info("stage %s: not applicable (%s)", st.name, why)
                     not_applicable[st.name] = why
-                    run.mark_stage(st.name, "not applicable", reason=why)
+                    if dry_run:
+                        plan.append({"stage": st.name, "status": "not applicable", "why": why})
+                    else:
+                        run.mark_stage(st.name, "not applicable", reason=why)
                     continue
                 if only_name and st.name != only_name:
                     if names.index(st.name) > names.index(only_name):
@@ -469,12 +478,26 @@ def run_pipeline(
                         inputs[need] = results[need].key
                     elif need in st.needs:
                         raise StageError(f"stage {st.name} needs {need}, which did not run")
+                if dry_run:
+                    version, cfg = st.code_version(), _section_config(rec, st.sections)
+                    status, why = run.explain(st.name, version, cfg, inputs, force=st.name in forced)
+                    plan.append({"stage": st.name, "status": status, "why": why})
+                    key = RunDir.stage_key(st.name, version, cfg, inputs)
+                    results[st.name] = StageResult(st.name, run.stage_dir(st.name), key, status == "up to date",
+                                                   0.0, {})
+                    if status != "up to date" and st.name == "00_read":
+                        plan.append({"stage": "...", "status": "unknown",
+                                     "why": "which later stages apply is known once the recording is read"})
+                        break
+                    continue
                 res = run.run_stage(st.name, st.code_version(), _section_config(rec, st.sections), inputs,
                                     lambda tmp, st=st: st.run(ctx, tmp), force=st.name in forced)
                 results[st.name] = res
                 ctx.done.append(st.name)
         finally:
             ctx.close()
+        if dry_run:
+            return {"run_dir": str(root.resolve()), "recipe": rec.name, "plan": plan}
         published = publish_outputs(root, ctx.done)
         summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start)
         if report:

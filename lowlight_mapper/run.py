@@ -197,6 +197,32 @@ class RunDir:
         except json.JSONDecodeError:
             return None
 
+    def explain(self, name: str, version: int | str, config: Any, inputs: dict[str, str],
+                force: bool = False) -> tuple[str, str]:
+        """``("up to date" | "will run", why)`` for a stage, without running it (``--dry-run``)."""
+        key = self.stage_key(name, version, config, inputs)
+        f = self.stage_dir(name) / STAGE_FILE
+        if not f.is_file():
+            return "will run", "not run yet"
+        try:
+            old = json.loads(f.read_text())
+        except json.JSONDecodeError:
+            return "will run", "unreadable .stage.json"
+        if old.get("key") == key:
+            return ("will run", "forced") if force else ("up to date", "")
+        why = []
+        if str(old.get("version")) != str(version):
+            why.append(f"code version {old.get('version')} -> {version}")
+        a = dict(_flat(json.loads(canonical_json(old.get("config", {})))))
+        b = dict(_flat(json.loads(canonical_json(config))))
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                why.append(f"{k}: {a.get(k)!r} -> {b.get(k)!r}")
+        for k in sorted(set(old.get("inputs", {})) | set(inputs)):
+            if old.get("inputs", {}).get(k) != inputs.get(k):
+                why.append(f"input {k} changed")
+        return "will run", "; ".join(why) or "key changed"
+
     def run_stage(
         self,
         name: str,
@@ -250,6 +276,15 @@ class RunDir:
                                      "seconds": round(seconds, 3)})
         log.info("stage %s: done in %.1f s", name, seconds)
         return StageResult(name, final, key, False, seconds, outputs)
+
+
+def _flat(d: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    if isinstance(d, dict):
+        out = []
+        for k, v in d.items():
+            out += _flat(v, f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [(prefix, d)]
 
 
 def _pid_alive(pid: int) -> bool:

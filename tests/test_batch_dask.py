@@ -65,9 +65,14 @@ def test_batch_on_local_cluster_with_a_broken_recording(tmp_path, fake_env):
     assert (out / "summary.html").read_text().count("<tr>") == 4
     traj = (out / "good" / "trajectory.tum").read_bytes()
 
-    # rerun: the good run is resumed from its cache (nothing recomputed), the broken one fails again
-    rows2 = run_batch([good, broken, missing], None, out, workers=1, stages=fake_stages(),
-                      cluster_kwargs={"host": "127.0.0.1"})
+    # rerun on an existing cluster (--scheduler ADDRESS): the good run is resumed from its cache
+    # (nothing recomputed), the broken one fails again
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        rows2 = run_batch([good, broken, missing], None, out, scheduler=cluster.scheduler_address,
+                          stages=fake_stages())
     by2 = {r["name"]: r for r in rows2}
     assert by2["good"]["status"] == "ok" and by2["good"]["stages_ran"] == 0 and by2["good"]["stages_cached"] == 6
     assert by2["broken"]["status"] == "failed"

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from lowlight_mapper.fuse.config import FuseConfig
 from lowlight_mapper.fuse.stage import fuse_stage

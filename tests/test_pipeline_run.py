@@ -43,8 +43,8 @@ def _values(path: Path) -> list[float]:
 def f_read(ctx, out: Path) -> dict:
     _log_call("00_read")
     vals = _values(ctx.recording)
-    (out / "info.json").write_text(json.dumps({"frames": len(vals), "streams": ["color", "depth"],
-                                               "groundtruth": False}))
+    streams = ["grey"] if os.environ.get("FAKE_MONO") else ["color", "depth"]
+    (out / "info.json").write_text(json.dumps({"frames": len(vals), "streams": streams, "groundtruth": False}))
     return {"frames": len(vals)}
 
 
@@ -117,7 +117,10 @@ def fake_stages(fail: str | None = None) -> list[Stage]:
     spec = [("00_read", ("reader", "camera"), ()), ("10_enhance", ("enhance",), ("00_read",)),
             ("20_track", ("track",), ("00_read", "10_enhance")), ("30_refine", ("refine",), ("20_track",)),
             ("40_fuse", ("fuse",), ("30_refine",)), ("50_export", ("export",), ("30_refine", "40_fuse"))]
-    return [Stage(n, sec, needs, body[n], version=1) for n, sec, needs in spec]
+    from lowlight_mapper.pipeline import _applies_fuse
+
+    applies = {"40_fuse": _applies_fuse, "50_export": _applies_fuse}  # as the real stage list: mesh needs depth
+    return [Stage(n, sec, needs, body[n], version=1, applies=applies.get(n)) for n, sec, needs in spec]
 
 
 OUTPUTS = ["trajectory.tum", "mesh.ply", "mesh.glb", "sparse/points3D.txt"]
@@ -345,3 +348,41 @@ def test_interrupted_swap_is_repaired(tmp_path, recording, calls):
     run_pipeline(recording, None, run, stages=fake_stages(), report=False)
     assert _take(calls) == []  # the old complete folder was restored and is up to date
     assert not list(run.glob(".40_fuse.*"))
+
+
+def test_dry_run_says_what_would_run_and_why(tmp_path, recording, calls):
+    run = tmp_path / "run"
+    fresh = run_pipeline(recording, None, run, stages=fake_stages(), dry_run=True)
+    assert [r["status"] for r in fresh["plan"]][:1] == ["will run"] and fresh["plan"][0]["why"] == "not run yet"
+    assert not (run / "00_read").exists() and _take(calls) == []
+    run_pipeline(recording, None, run, stages=fake_stages(), report=False)
+    _take(calls)
+    manifest = (run / "manifest.json").read_text()
+    p = run_pipeline(recording, None, run, overrides=["refine.max_iterations=7"], stages=fake_stages(), dry_run=True)
+    by = {r["stage"]: r for r in p["plan"]}
+    assert [by[n]["status"] for n in ALL] == ["up to date"] * 3 + ["will run"] * 3
+    from lowlight_mapper.refine.config import RefineConfig
+
+    assert f"refine.max_iterations: {RefineConfig().max_iterations} -> 7" in by["30_refine"]["why"]
+    assert by["40_fuse"]["why"] == "input 30_refine changed"
+    assert _take(calls) == [] and (run / "manifest.json").read_text() == manifest
+    p = run_pipeline(recording, None, run, force=["track"], stages=fake_stages(), dry_run=True)
+    assert {r["stage"]: r["why"] for r in p["plan"]}["20_track"] == "forced"
+
+
+def test_no_depth_no_mesh_and_stale_mesh_removed(tmp_path, recording, calls, monkeypatch):
+    run = tmp_path / "run"
+    run_pipeline(recording, None, run, stages=fake_stages(), report=False)
+    assert (run / "mesh.ply").is_file()
+    _take(calls)
+    # the same folder, now a recording without depth: read reruns (its info changed), no fuse/export
+    monkeypatch.setenv("FAKE_MONO", "1")
+    s = run_pipeline(recording, None, run, force=["read"], stages=fake_stages(), report=False)
+    assert _take(calls) == ["00_read"]  # enhance ... refine keep their keys (read's config and inputs are unchanged)
+    assert s["stages"]["40_fuse"]["status"] == "not applicable" and "no depth" in s["stages"]["40_fuse"]["reason"]
+    assert s["stages"]["50_export"]["status"] == "not applicable"
+    assert not (run / "mesh.ply").exists() and not (run / "mesh.glb").exists()
+    assert s["files"]["trajectory.tum"]["from"] == "30_refine/trajectory.tum"
+    assert s["files"]["sparse"]["from"] == "30_refine/sparse"
+    m = json.loads((run / "manifest.json").read_text())
+    assert m["stages"]["40_fuse"]["status"] == "not applicable"

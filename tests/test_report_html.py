@@ -68,6 +68,8 @@ def make_fake_run(root: Path, n: int = 60, with_gt: bool = True) -> dict:
     if with_gt:
         _circle(n).write_tum(root / "60_evaluate" / "groundtruth.tum")
         (root / "60_evaluate" / "metrics.json").write_text(json.dumps(metrics))
+        (root / "60_evaluate" / "ate_errors.csv").write_text(
+            "timestamp,error_m\n" + "".join(f"{i / 30:.6f},{0.03 + 0.01 * np.sin(i):.6f}\n" for i in range(n)))
     summary = {
         "recording": str(root / "missing_recording.bag"), "recipe": "test", "lowlight_mapper": "0.1.0",
         "run_dir": str(root), "finished": "now", "wall_seconds": 12.5,
@@ -96,7 +98,9 @@ def test_report_is_self_contained_with_every_section(tmp_path):
     assert "<link" not in text and "@import" not in text
     imgs = re.findall(r'<img [^>]*src="data:image/(png|jpeg);base64,', text)
     # numbers cards + trajectory + brightness + tracking + 3 darkest x enhanced (raw missing) + plan + timings
-    assert len(imgs) >= 8, len(imgs)
+    assert len(imgs) >= 9, len(imgs)
+    traj = re.search(r'id="trajectory".*?</section>', text, re.S).group(0)
+    assert traj.count("<img ") == 2  # top view + ATE over time
     assert "not available" in text  # the raw frames: the recording does not exist here
     assert "ATE RMSE 0.034" in text or "0.0345" in text
     assert "not applicable (the recording has no depth)" in text

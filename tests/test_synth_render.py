@@ -222,3 +222,20 @@ def test_lamp_flicker_modulates_lit_zone_only_when_enabled():
     m_off = np.array([off.radiance(pose, t)[0].mean() for t in times])
     assert np.ptp(m_off) == 0.0
     assert np.ptp(m_on) / m_on.mean() > 0.1  # 100 Hz flicker sampled at 30 Hz beats visibly
+
+
+def test_gt_mesh_has_no_unobservable_faces(site):
+    n = site.triangle_normals()
+    valid = site.valid_triangles()
+    c = site.vertices[site.triangles].mean(1)
+    H = site.config.height
+    L, W = site.config.size
+    down_on_floor = valid & (n[:, 2] < -0.99) & (np.abs(c[:, 2]) < 1e-9)
+    up_at_ceiling = valid & (n[:, 2] > 0.99) & (np.abs(c[:, 2] - H) < 1e-9)
+    outside = valid & (((n[:, 1] < -0.99) & (c[:, 1] < -0.2)) | ((n[:, 1] > 0.99) & (c[:, 1] > W + 0.2))
+                       | ((n[:, 0] < -0.99) & (c[:, 0] < -0.2)) | ((n[:, 0] > 0.99) & (c[:, 0] > L + 0.2)))
+    assert not down_on_floor.any() and not up_at_ceiling.any() and not outside.any()
+    # while the faces a camera inside sees are there: floor top, ceiling underside, inner wall faces
+    assert (valid & (n[:, 2] > 0.99) & (np.abs(c[:, 2]) < 1e-9)).any()
+    assert (valid & (n[:, 2] < -0.99) & (np.abs(c[:, 2] - H) < 1e-9)).any()
+    assert (valid & (n[:, 1] > 0.99) & (np.abs(c[:, 1]) < 1e-9)).any()

@@ -44,7 +44,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -96,7 +96,8 @@ class SystemSpec:
 def default_systems(quick: bool) -> list[SystemSpec]:
     """Ours under UVLE-Net, its fast path, the classic enhancers, none; ORB front end; Open3D; COLMAP."""
     # uvle-full: UVLE-Net at full resolution; uvle-fast (= the recipes' "uvle"): maps estimated at 1/8, upsampled
-    enh = ["uvle-full", "uvle-fast", "clahe", "none"] if quick else ["uvle-full", "uvle-fast", *CLASSIC_ENHANCERS, "none"]
+    # --quick leaves uvle-full out: ~1-3 s per 640x480 frame on 2 CPU cores
+    enh = ["uvle-fast", "clahe", "none"] if quick else ["uvle-full", "uvle-fast", *CLASSIC_ENHANCERS, "none"]
     # --quick: on lit sequences only the enhancer-free run and the fast path
     out = [SystemSpec(f"ours ({e})", "ours", [f"enhance.method={e}"], on_lit=not quick or e in ("uvle-fast", "none"))
            for e in enh]
@@ -509,7 +510,8 @@ def aggregate(rec: dict) -> dict:
                                      "peak_rss_mib", "fuse_blocks")}
     out.update(runs=len(runs), ate_sim3_m=_median(a), ate_min_m=min(finite) if finite else None,
                ate_max_m=max(finite) if finite else None, ate_se3_m=_median([r.get("ate_se3_m") for r in runs]),
-               rpe_1s_m=_median([r.get("rpe_1s_m") for r in runs]), with_pose=_median([r.get("with_pose") for r in runs]),
+               rpe_1s_m=_median([r.get("rpe_1s_m") for r in runs]),
+               with_pose=_median([r.get("with_pose") for r in runs]),
                segments=_median([r.get("segments") for r in runs]), fscore=_median([r.get("fscore") for r in runs]),
                error=err)
     n = out["frames"] or rec["frames"]
@@ -525,7 +527,8 @@ def main_table(records: list[dict], title: str) -> Table:
         g = aggregate(rec)
         rec["aggregate"] = g
         if "frames" not in g:
-            t.add(rec["sequence"], rec["system"], rec["frames"], 0, f"error: {g['error']}", *([None] * (len(COLUMNS) - 5)))
+            t.add(rec["sequence"], rec["system"], rec["frames"], 0, f"error: {g['error']}",
+                  *([None] * (len(COLUMNS) - 5)))
             continue
         so = rec["speed_only"]
         spread = (f"{100 * g['ate_min_m']:.2f}-{100 * g['ate_max_m']:.2f}"
@@ -561,7 +564,7 @@ def targets_table(records: list[dict], mem_records: list[dict]) -> Table:
     t = Table("Targets", ["target", "sequence", "ours", "measured", "needed", "met"])
     agg = [(r, r.get("aggregate") or aggregate(r)) for r in records]
     for r, g in agg:
-        if r["kind"] != "ours" or r["system"] not in ("ours (uvle-full)", "ours (uvle-fast)") or g.get("rt_ratio") is None:
+        if r["system"] not in ("ours (uvle-full)", "ours (uvle-fast)") or g.get("rt_ratio") is None:
             continue
         if g.get("fuse_ms") is None:
             continue  # no depth, no fusion: not the end-to-end target
@@ -658,6 +661,7 @@ def bench_tables(seqs: list[SeqSpec], systems: list[SystemSpec], work: Path, see
         records += bench_sequence(seq, systems, work, seeds=seeds, isolate=isolate, timeout_s=timeout_s)
     main = main_table(records, "Whole pipeline against its peers: accuracy, speed, memory")
     main.notes += list(notes or [])
+    where = "in a fresh child process" if isolate else "in this process (not isolated: peak RSS is the process's so far)"
     main.notes.append(
         f"ATE: RMSE after Sim(3) alignment (median over the runs; spread = min-max), SE(3) beside it, of the "
         f"refined trajectory (ours: 30_refine/trajectory.tum); RPE: translation RMSE over 1 s after the Sim(3) scale. "
@@ -667,7 +671,7 @@ def bench_tables(seqs: list[SeqSpec], systems: list[SystemSpec], work: Path, see
         f"(Open3D: odometry and TSDF; COLMAP: feature extraction + matching + mapping, over all frames, i.e. 1/3 of "
         f"its per-image cost). e2e = enhance + track + refine + fuse (ours; export/evaluate/report only in 'wall s'); "
         f"'e2e / duration' < 1 is faster than real time. Times and memory are those of the first run of each system, "
-        f"{'in a fresh child process' if isolate else 'in this process (not isolated: peak RSS is the whole process so far)'}. F@2cm: mesh F-score against the true surface (synthetic site only), mesh aligned "
+        f"{where}. F@2cm: mesh F-score against the true surface (synthetic site only), mesh aligned "
         f"by the rigid fit of the poses. Peers get the raw (dark) frames.")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     main.notes.append(f"Load average at the end: {load:.1f} on {os.cpu_count()} cores (times on a shared machine are "

@@ -141,8 +141,6 @@ def _room(table: Table, work: Path, quick: bool) -> None:
 
 
 def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool) -> None:
-    import dataclasses
-
     from ..config import load_recipe
     from ..io.framestore import FrameStore
     from ..io.open import open_sequence

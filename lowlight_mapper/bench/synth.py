@@ -129,11 +129,12 @@ def run(args) -> list[Table]:
     klt = Table("synth: frames along the 300-frame loop as a KLT tracker sees them",
                 ["seed", "frames", "mean grey min", "mean grey median", "mean grey max", "frames grey<20",
                  "corners median (raw)", "KLT survival (raw)", "corners median (noise-free, auto-exposed)",
-                 "KLT survival (noise-free)"],
+                 "KLT survival (noise-free)", "KLT survival raw, frames grey<20", "same frames noise-free"],
                 notes=["Raw: the recorded 8-bit frames (fixed exposure, sensor noise). Noise-free auto-exposed: the "
                        "same views rendered without noise and scaled to mean grey ~110 — what enhancement could "
                        "recover at best. KLT survival: share of Shi-Tomasi corners tracked to the next frame "
-                       "(21x21, 4 levels) with forward-backward error < 1 px."])
+                       "(21x21, 4 levels) with forward-backward error < 1 px. In the dark frames the raw corner "
+                 "count includes corners on noise."])
     dep = Table("synth: depth errors against the exact depth (RealSense D435 model)",
                 ["range", "valid share", "RMS error (mm)", "model RMS k*z^2 over the same pixels (mm)"])
     zbins = [(0.3, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 4.5), (4.5, 6.0), (6.0, 99.0)]
@@ -175,8 +176,12 @@ def run(args) -> list[Table]:
             cf += c
             sf += s_
         means_a = np.asarray(means)
-        klt.add(seed, len(means), means_a.min(), float(np.median(means_a)), means_a.max(), int((means_a < 20).sum()),
-                float(np.median(cr)), float(np.mean(sr)), float(np.median(cf)), float(np.mean(sf)))
+        dark = means_a < 20
+        sr_a, sf_a = np.asarray(sr), np.asarray(sf)
+        klt.add(seed, len(means), means_a.min(), float(np.median(means_a)), means_a.max(), int(dark.sum()),
+                float(np.median(cr)), float(np.mean(sr)), float(np.median(cf)), float(np.mean(sf)),
+                float(sr_a[dark].mean()) if dark.any() else float("nan"),
+                float(sf_a[dark].mean()) if dark.any() else float("nan"))
     for lo, hi in zbins:
         e = np.concatenate(zerr[(lo, hi)], axis=1) if zerr[(lo, hi)] else np.zeros((2, 0))
         tot, ok = zval[(lo, hi)]

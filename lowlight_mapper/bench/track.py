@@ -266,7 +266,7 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
     acc = Table("Tracking accuracy (redkitchen; ATE after Sim(3) alignment, SE(3) beside it)", COLUMNS)
     acc.notes.append(f"Seeded methods: median over {seeds} seeds (peers: {peer_seeds or seeds}), spread min-max. Open3D odometry is deterministic "
                      "(one run). ms/frame: tracker only, enhancement excluded; the 2-core machine was shared with other "
-                     "jobs (load 2-6) while this ran, so speeds are pessimistic.")
+                     "jobs (load average 12-16) while this ran, so speeds are pessimistic.")
     speed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
     peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
     o3d_enhancers = peer_enhancers if o3d_enhancers is None else tuple(o3d_enhancers)

@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="rerun this stage even when up to date (repeatable)")
     p.add_argument("--no-report", action="store_true", help="do not write report.html / report.json")
+    p.add_argument("--dry-run", action="store_true",
+                   help="run nothing: say which stages would run and why (changed recipe keys, code, inputs)")
     p.set_defaults(func=run)
 
 
@@ -88,6 +90,13 @@ def run(args) -> int:
         from ..errors import InputError
 
         raise InputError(recording, "no such recording")
+    if args.dry_run:
+        plan = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
+                            overrides=args.overrides, dry_run=True)
+        print(f"run directory: {plan['run_dir']} (recipe {plan['recipe']}); dry run, nothing ran")
+        for row in plan["plan"]:
+            print(f"  {row['stage']:<12} {row['status']:<15} {row['why']}")
+        return 0
     handler = add_log_file(out / "log.txt")
     cmd = sys.argv[1:] if Path(sys.argv[0]).name == "lowlight-mapper" else [
         "run", str(recording), "--out", str(out), *(["--recipe", str(args.recipe)] if args.recipe else []),

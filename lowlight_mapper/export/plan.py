@@ -7,7 +7,7 @@ over their bounding box) and keep the top-most surface per pixel. As in an archi
 building is cut at a height (``cut_height_m`` above the floor, default 1.8 m; the floor is the 1st
 percentile of heights): triangles wholly above the cut (ceilings, beams) are left out, so the
 plan shows the floor, the furniture and the walls' cut tops. Shading is by height
-(a colour ramp from floor to the top, with a legend in metres) or by the mesh's vertex colours,
+(a colour ramp from the floor up to the cut, legend in metres above the floor) or by the mesh's vertex colours,
 both modulated by a light hill-shade from the surface normal so walls and edges stand out. A scale
 bar in metres, the x/y axis arrows of the frame (in the site frame: walls along x/y) and the
 camera path (red) are drawn. No
@@ -232,9 +232,9 @@ def render_plan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
         cv2.rectangle(canvas, (lx, ly0), (lx + 18, ly1), (0, 0, 0), 1)
         for val in (0.0, 0.5, 1.0):
             yy = int(ly1 - val * (ly1 - ly0))
-            cv2.putText(canvas, f"{zlo + val * (zhi - zlo):.2f} m", (lx + 22, yy + 4), font, 0.42, (0, 0, 0), 1,
+            cv2.putText(canvas, f"{val * (zhi - zlo):.2f} m", (lx + 22, yy + 4), font, 0.42, (0, 0, 0), 1,
                         cv2.LINE_AA)
-        cv2.putText(canvas, "height", (lx, ly0 - 6), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(canvas, "above floor", (lx - 10, ly0 - 6), font, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     return canvas
 
 

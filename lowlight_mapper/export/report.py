@@ -222,8 +222,22 @@ def trajectory_section(root: Path, summary: dict) -> str:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title, fontsize=10)
-    return _png(fig) + _note("Seen from above: the plane of the trajectory's largest spread. Keyframes are dots, "
-                             "loop closures red lines.")
+    out = _png(fig) + _note("Seen from above: the plane of the trajectory's largest spread. Keyframes are dots, "
+                            "loop closures red lines.")
+    errs = root / "60_evaluate" / "ate_errors.csv"
+    if errs.is_file():
+        c = _read_csv(errs)
+        t, e = _num(c.get("timestamp", [])), _num(c.get("error_m", []))
+        if len(t):
+            fig = _figure(9, 2.4)
+            ax = fig.add_subplot(1, 1, 1)
+            ax.plot(t - t[0], e * 100, color="#e53935", lw=1)
+            ax.set_xlabel("time, s")
+            ax.set_ylabel("ATE, cm")
+            ax.grid(alpha=0.3)
+            ax.set_title("position error over time (after alignment)", fontsize=10)
+            out += _png(fig)
+    return out
 
 
 def _groundtruth_of(summary: dict):

@@ -23,7 +23,7 @@ class RefineConfig:
     depth_sigma_rel: float = 0.01  # RGB-D: relative depth noise; weighs depth against reprojection (depth mode)
     prior_position_sigma_m: float = 0.05  # RGB-D: VO position prior std (priors mode; keeps metric scale)
     refine_intrinsics: bool = False  # also refine fx, fy (never the principal point); helps long sequences with assumed intrinsics
-    max_iterations: int = 100  # Ceres iterations per bundle adjustment
+    max_iterations: int = 40  # Ceres iterations per bundle adjustment (VO starts close: 40 reach the same ATE as 100)
     ba_rounds: int = 2  # BA, drop outlier observations, BA again
     threads: int = -1  # Ceres threads (-1: all)
     # ---- loop closure ------------------------------------------------------------------------

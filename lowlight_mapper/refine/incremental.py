@@ -46,7 +46,7 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
     segs, counts = np.unique(data.kf_segment, return_counts=True)
     info = {"segments_merged": 0, "segments_unconnected": 0, "merge_method": "loops"}
     poses = np.array(kf_poses, copy=True)
-    if len(segs) < 2:
+    if len(segs) < 2 and cfg.incremental != "always":
         return poses, info, []
     loops: list[Loop] = []
     if load_grey is not None:
@@ -62,8 +62,8 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
         for lp in loops:
             lp.depth_is_measured = depth_loader is not None
         seg_depth = depth_at
-    else:
-        log.warning("segments cannot be merged without the enhanced frames; appending them end to end")
+    elif len(segs) > 1:
+        log.warning("no keyframe images for loop matches between segments; only the incremental mapper can join them")
     ref = int(segs[np.argmax(counts)])
     placed = {ref}
     used: list[Loop] = []
@@ -79,7 +79,6 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
         sa, sb = int(data.kf_segment[best.kf_a]), int(data.kf_segment[best.kf_b])
         if sa in placed:  # move b's segment: T_b -> T_a @ a_from_b
             target, src_k, moving = poses[best.kf_a] @ best.a_from_b, best.kf_b, sb
-            uv_m, Xa = best.uv_b, None
         else:  # move a's segment: T_a -> T_b @ b_from_a
             target, src_k, moving = poses[best.kf_b] @ invert_pose(best.a_from_b), best.kf_a, sa
         s = 1.0
@@ -95,19 +94,23 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
                  sa if moving == sb else sb, best.kf_a, best.kf_b, best.inliers, s)
     if cfg.incremental == "always" or len(placed) < len(segs):
         try:
-            moved = incremental_mapping_merge(cfg, data, poses, loops, ref, placed, work_dir)
+            moved, n_reg, mapped_poses = incremental_mapping_merge(cfg, data, poses, loops, ref, placed, work_dir)
         except Exception as e:  # the mapper is a fallback; the loops' placement stands
             log.warning("incremental mapping failed (%s: %s); keeping the loop-based placement", type(e).__name__, e)
-            moved = {}
+            moved, n_reg, mapped_poses = {}, 0, {}
         for sgi, (Tm, reg) in moved.items():
             m = data.kf_segment == sgi
             poses[m] = _sim3_poses(poses[m], Tm.s, Tm.R, Tm.t)
             if sgi not in placed:
                 placed.add(sgi)
                 info["segments_merged"] += 1
+        if cfg.incremental == "always" and mapped_poses:
+            for k, T in mapped_poses.items():  # the mapper's keyframe poses initialise the BA
+                poses[k] = T
+            info["merge_method"] = "incremental"
         if moved:
             info["merge_method"] = "loops+incremental"
-        info["incremental_registered_keyframes"] = int(sum(r for _, r in moved.values()))
+        info["incremental_registered_keyframes"] = int(n_reg)  # in the mapper's largest model
     # segments no loop reaches: start where the previous keyframe ended
     for sgi in segs:
         sgi = int(sgi)
@@ -201,8 +204,12 @@ def write_database(path: Path, data: TrackData, loops: list[Loop], min_matches: 
 
 
 def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndarray, loops: list[Loop], ref: int,
-                              placed: set[int], work_dir: Path | None) -> dict:
-    """Run pycolmap's incremental mapper; ``{segment: (Sim3 onto the merged frame, #registered)}``."""
+                              placed: set[int], work_dir: Path | None) -> tuple[dict, int, dict]:
+    """Run pycolmap's incremental mapper.
+
+    Returns ``({segment: (Sim3 onto the merged frame, #registered)}, #registered keyframes,
+    {keyframe: world_from_cam in the merged frame})`` (the last only with ``incremental: always``).
+    """
     import tempfile
 
     import pycolmap
@@ -222,6 +229,7 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
         opts.ba_refine_extra_params = False
         opts.ba_refine_principal_point = False
         opts.min_model_size = 3
+        opts.extract_colors = False  # the database has no image files
         opts.mapper.init_min_tri_angle = 4.0  # keyframes of a walk: short baselines
         recs = pycolmap.incremental_mapping(str(work_dir / "database.db"), str(work_dir), str(work_dir / "models"), opts)
     finally:
@@ -229,7 +237,7 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
             tmp.cleanup()
     if not recs:
         log.warning("incremental mapping: no model from %d keyframe pairs", n_pairs)
-        return {}
+        return {}, 0, {}
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     K = data.num_keyframes
     mapped = {}
@@ -241,12 +249,19 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
     # merged frame <- mapper frame: from the placed segments' keyframes (already in the merged, metric frame)
     anchor = [k for k in mapped if int(data.kf_segment[k]) in placed]
     if len(anchor) < 3:
-        return {}
+        return {}, len(mapped), {}
     src = np.array([mapped[k][0] for k in anchor])
     dst = poses[anchor, :3, 3]
     to_merged = umeyama(src, dst, with_scale=True)
     out = {}
     mono = data.mode == "mono"
+    mp: dict = {}
+    if cfg.incremental == "always":
+        for k, (_, cfw) in mapped.items():
+            T = np.eye(4)
+            T[:3, :4] = cfw
+            mp[k] = Sim3(1.0, to_merged.R, to_merged.t).apply_poses(np.linalg.inv(T)[None])[0]
+            mp[k][:3, 3] = to_merged.apply_points(mapped[k][0][None])[0]
     for sgi in np.unique(data.kf_segment):
         sgi = int(sgi)
         ks = [k for k in mapped if int(data.kf_segment[k]) == sgi]
@@ -263,4 +278,4 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
             pc, tc = p - p.mean(0), target - target.mean(0)
             s_ = float((pc * tc).sum() / max((pc * pc).sum(), 1e-12))
         out[sgi] = (Sim3(s_, R, target.mean(0) - s_ * p.mean(0)), len(ks))
-    return out
+    return out, len(mapped), mp

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import Intrinsics, invert_pose, so3_exp, so3_log
+from ..geometry import Intrinsics, invert_pose, so3_log
 from .config import RefineConfig
 
 log = logging.getLogger(__name__)
@@ -340,4 +340,4 @@ def loop_edges_consistent(loops: list[Loop], kf_world_from_cam: np.ndarray, max_
 
 
 __all__ = ["Loop", "SparseDepth", "detect_loops", "optimise_pose_graph", "odometry_edges", "loop_edges_consistent",
-           "so3_exp"]
+           "loop_scale"]

@@ -83,8 +83,12 @@ class SiteConfig:
 class MeshBuilder:
     """Accumulates boxes/prisms as triangles with material ids, planar texture bases and part tags."""
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, floor_z: float | None = None, ceiling_z: float | None = None):
         self.rng = rng
+        # faces lying on the floor or against the ceiling can never be seen: not added (keeps the
+        # ground-truth mesh to surfaces a camera inside can observe)
+        self.floor_z = floor_z
+        self.ceiling_z = ceiling_z
         self.V: list[np.ndarray] = []
         self.F: list[np.ndarray] = []
         self.mat: list[np.ndarray] = []
@@ -116,16 +120,24 @@ class MeshBuilder:
             self.part.append(np.array([self._part_id(part)]))
 
     def box(self, lo, hi, material: str, part: str = "clutter", R: np.ndarray | None = None,
-            centre: np.ndarray | None = None, faces: str = "xXyYzZ", mats: dict | None = None) -> None:
+            centre: np.ndarray | None = None, faces: str = "xXyYzZ", mats: dict | None = None,
+            skip: str = "") -> None:
         """Axis-aligned box [lo, hi], optionally rotated by R about ``centre`` (default: its centre).
 
-        ``faces`` chooses which of -x +x -y +y -z +z faces to add (as letters x X y Y z Z);
-        ``mats`` overrides the material per face letter.
+        ``faces`` chooses which of -x +x -y +y -z +z faces to add (as letters x X y Y z Z), ``skip``
+        removes some; ``mats`` overrides the material per face letter. A bottom face on the floor
+        and a top face against the ceiling are left out (never visible) unless the box is tilted.
         """
         lo = np.asarray(lo, np.float64)
         hi = np.asarray(hi, np.float64)
         if np.any(hi - lo <= 0):
             return
+        upright = R is None or abs(np.asarray(R)[2, 2] - 1.0) < 1e-12
+        if upright and self.floor_z is not None and lo[2] <= self.floor_z + 1e-9:
+            skip += "z"
+        if upright and self.ceiling_z is not None and hi[2] >= self.ceiling_z - 1e-9:
+            skip += "Z"
+        faces = "".join(f for f in faces if f not in skip)
         x0, y0, z0 = lo
         x1, y1, z1 = hi
         ex, ey, ez = np.eye(3)
@@ -173,6 +185,11 @@ class MeshBuilder:
             t /= np.linalg.norm(t)
             self.quad(corners, material, part, t, a, uv0 + np.array([k * 2 * np.pi * radius / sides, 0]))
         for end, sgn in ((p0, -1), (p1, 1)):
+            cap_z = a[2] * sgn  # +1: cap faces up, -1: faces down
+            if self.floor_z is not None and cap_z < -0.999 and end[2] <= self.floor_z + 1e-9:
+                continue  # standing on the floor: never seen
+            if self.ceiling_z is not None and cap_z > 0.999 and end[2] >= self.ceiling_z - 1e-9:
+                continue
             c = end + ring * radius
             order = range(sides) if sgn > 0 else range(sides - 1, -1, -1)
             pts = c[list(order)]
@@ -265,32 +282,38 @@ class Site:
 
 
 def _wall_x(b: MeshBuilder, x0: float, x1: float, y0: float, y1: float, h: float, material: str, part: str,
-            openings: list[tuple[float, float, float, float]] = (), inner_mats: dict | None = None) -> None:
-    """A wall running along x from x0 to x1, thickness [y0, y1], with openings (x_start, x_end, z_bottom, z_top)."""
+            openings: list[tuple[float, float, float, float]] = (), inner_mats: dict | None = None,
+            skip: str = "") -> None:
+    """A wall along x from x0 to x1, thickness [y0, y1], with openings (x_start, x_end, z_bottom, z_top).
+
+    ``skip``: faces never seen (the outside face of an outer wall)."""
     cuts = sorted(openings)
     x = x0
+    ends = "x" if skip else ""  # an outer wall's own ends stick out of the building
     for ox0, ox1, oz0, oz1 in cuts:
-        b.box((x, y0, 0), (ox0, y1, h), material, part, mats=inner_mats)
+        b.box((x, y0, 0), (ox0, y1, h), material, part, mats=inner_mats, skip=skip + ends)
+        ends = ""
         if oz0 > 0:
-            b.box((ox0, y0, 0), (ox1, y1, oz0), material, part, mats=inner_mats)
+            b.box((ox0, y0, 0), (ox1, y1, oz0), material, part, mats=inner_mats, skip=skip)
         if oz1 < h:
-            b.box((ox0, y0, oz1), (ox1, y1, h), material, part, mats=inner_mats)
+            b.box((ox0, y0, oz1), (ox1, y1, h), material, part, mats=inner_mats, skip=skip)
         x = ox1
-    b.box((x, y0, 0), (x1, y1, h), material, part, mats=inner_mats)
+    b.box((x, y0, 0), (x1, y1, h), material, part, mats=inner_mats, skip=skip + ends + ("X" if skip else ""))
 
 
 def _wall_y(b: MeshBuilder, y0: float, y1: float, x0: float, x1: float, h: float, material: str, part: str,
-            openings: list[tuple[float, float, float, float]] = (), inner_mats: dict | None = None) -> None:
-    """A wall running along y from y0 to y1, thickness [x0, x1], with openings (y_start, y_end, z_bottom, z_top)."""
+            openings: list[tuple[float, float, float, float]] = (), inner_mats: dict | None = None,
+            skip: str = "") -> None:
+    """A wall along y from y0 to y1, thickness [x0, x1], with openings (y_start, y_end, z_bottom, z_top)."""
     y = y0
     for oy0, oy1, oz0, oz1 in sorted(openings):
-        b.box((x0, y, 0), (x1, oy0, h), material, part, mats=inner_mats)
+        b.box((x0, y, 0), (x1, oy0, h), material, part, mats=inner_mats, skip=skip)
         if oz0 > 0:
-            b.box((x0, oy0, 0), (x1, oy1, oz0), material, part, mats=inner_mats)
+            b.box((x0, oy0, 0), (x1, oy1, oz0), material, part, mats=inner_mats, skip=skip)
         if oz1 < h:
-            b.box((x0, oy0, oz1), (x1, oy1, h), material, part, mats=inner_mats)
+            b.box((x0, oy0, oz1), (x1, oy1, h), material, part, mats=inner_mats, skip=skip)
         y = oy1
-    b.box((x0, y, 0), (x1, y1, h), material, part, mats=inner_mats)
+    b.box((x0, y, 0), (x1, y1, h), material, part, mats=inner_mats, skip=skip)
 
 
 def _rot_z(a: float) -> np.ndarray:
@@ -343,9 +366,9 @@ def make_site(seed: int = 0, moved_wall_offset_m: float = 0.0, config: SiteConfi
     cfg = replace(cfg, seed=seed, moved_wall_offset_m=moved_wall_offset_m, **changes)
     cfg.validate()
     rng = np.random.default_rng([cfg.seed, 1])
-    b = MeshBuilder(np.random.default_rng([cfg.seed, 2]))
     L, W = cfg.size
     H = cfg.height
+    b = MeshBuilder(np.random.default_rng([cfg.seed, 2]), floor_z=0.0, ceiling_z=H)
     px = cfg.partition_x
     t = 0.25  # outer wall thickness
     loop = loop_waypoints(cfg)
@@ -357,11 +380,11 @@ def make_site(seed: int = 0, moved_wall_offset_m: float = 0.0, config: SiteConfi
     win = []
     for x in np.arange(2.0, L - 2.0, 3.5):
         win.append((x, x + 1.6, 0.9, 2.2))
-    _wall_x(b, -t, L + t, -t, 0.0, H, "blockwork", "wall_south", win)
-    _wall_x(b, -t, L + t, W, W + t, H, "plaster", "wall_north", [(px + 3.0, px + 4.2, 0.0, 2.2)])
-    _wall_y(b, 0.0, W, -t, 0.0, H, "blockwork", "wall_west", [(W / 2 - 1.0, W / 2 + 1.0, 1.0, 2.2)])
+    _wall_x(b, -t, L + t, -t, 0.0, H, "blockwork", "wall_south", win, skip="y")
+    _wall_x(b, -t, L + t, W, W + t, H, "plaster", "wall_north", [(px + 3.0, px + 4.2, 0.0, 2.2)], skip="Y")
+    _wall_y(b, 0.0, W, -t, 0.0, H, "blockwork", "wall_west", [(W / 2 - 1.0, W / 2 + 1.0, 1.0, 2.2)], skip="x")
     _wall_y(b, 0.0, W, L, L + t, H, "formwork_concrete", "wall_east",
-            [(y, y + 1.4, 0.9, 2.2) for y in np.arange(2.0, W - 2.0, 3.2)])
+            [(y, y + 1.4, 0.9, 2.2) for y in np.arange(2.0, W - 2.0, 3.2)], skip="X")
 
     # partition between the bays, with the two doors the loop uses; east face spray-marked
     ys, yn = DOOR_Y

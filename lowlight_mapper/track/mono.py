@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry import Intrinsics, invert_pose
 from .config import TrackConfig
-from .vo import FrameResult, Keyframe, TrackerBase, reprojection_errors, seed_rng, solve_pnp
+from .vo import FrameResult, Keyframe, TrackerBase, reprojection_errors, seed_rng, shuffled, solve_pnp
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +135,8 @@ class MonoTracker(TrackerBase):
         p1, p0 = uv[ia].astype(np.float64), r_uv[ib].astype(np.float64)
         if np.median(np.linalg.norm(p1 - p0, axis=1)) < cfg.mono_init_parallax_px:
             return None
+        perm, (p0, p1) = shuffled(p0, p1)  # seeded RANSAC samples (see vo.seed_rng)
+        common = common[perm]
         E, mask = cv2.findEssentialMat(p0, p1, self.K, method=cv2.RANSAC, prob=0.999,
                                        threshold=cfg.ransac_threshold_px)
         if E is None or E.shape != (3, 3):

@@ -57,10 +57,27 @@ class Keyframe:
     extra: dict = field(default_factory=dict)
 
 
+_RNG = np.random.default_rng(0)
+
+
 def seed_rng(seed: int) -> None:
+    """Seed the randomness of the next RANSAC calls.
+
+    OpenCV's RANSAC (solvePnPRansac, findEssentialMat) draws from its own fixed-seed generator,
+    so ``cv2.setRNGSeed`` alone leaves it deterministic; the correspondences are therefore also
+    shuffled with this seeded generator before each call, which changes the minimal samples.
+    """
     import cv2
 
+    global _RNG
     cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
+    _RNG = np.random.default_rng(int(seed) & 0x7FFFFFFFFFFF)
+
+
+def shuffled(*arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A seeded permutation and the arrays permuted by it (see :func:`seed_rng`)."""
+    perm = _RNG.permutation(len(arrays[0]))
+    return perm, [np.ascontiguousarray(a[perm]) for a in arrays]
 
 
 def reprojection_errors(K: np.ndarray, cam_from_world: np.ndarray, obj: np.ndarray, img: np.ndarray) -> np.ndarray:
@@ -113,8 +130,9 @@ def solve_pnp(K: np.ndarray, obj: np.ndarray, img: np.ndarray, cfg: TrackConfig,
         inl = reprojection_errors(K, Tp, obj, img) < 2.0 * thr
         if inl.sum() >= 6:
             best_T, best_in = Tp, inl
+    _, (obj_s, img_s) = shuffled(obj, img)
     try:
-        ok, rvec, tvec, idx = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=cfg.ransac_iterations,
+        ok, rvec, tvec, idx = cv2.solvePnPRansac(obj_s, img_s, K, None, iterationsCount=cfg.ransac_iterations,
                                                  reprojectionError=thr, confidence=0.999,
                                                  flags=cv2.SOLVEPNP_EPNP)
     except cv2.error:
