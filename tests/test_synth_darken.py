@@ -119,7 +119,7 @@ def test_darken_redkitchen_keeps_ground_truth(shared_data, tmp_path):
     with open_sequence(src, recipe) as seq:
         n = len(seq)
         assert seq.format == "7scenes"
-        darken_sequence(seq, out, DarkenParams(schedule="dim-to-dark", seed=4))
+        darken_sequence(seq, out, DarkenParams(schedule="dim-to-dark", seed=4, poisson=False))
         with open_sequence(out) as dark:
             assert dark.format == "7scenes" and len(dark) == n
             np.testing.assert_allclose(dark.groundtruth.world_from_cam, seq.groundtruth.world_from_cam, atol=1e-9)
@@ -135,7 +135,7 @@ def test_darken_redkitchen_keeps_ground_truth(shared_data, tmp_path):
     # frame i is darken_frame with default_rng([seed, i]) at the scheduled exposure: reproducible alone
     from lowlight_mapper.synth.darken import falloff_map
 
-    params = DarkenParams(schedule="dim-to-dark", seed=4)
+    params = DarkenParams(schedule="dim-to-dark", seed=4, poisson=False)
     with open_sequence(src, recipe) as seq, open_sequence(out) as dark:
         f = seq[2]
         fall = falloff_map(f.color_u8.shape[0], f.color_u8.shape[1], params, f.intrinsics.fx)

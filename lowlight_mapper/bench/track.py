@@ -316,6 +316,9 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
         tables.append(speed)
     if speed:
         tables.append(speed_table(seq, intr))
+        e = euroc_speed(data_dir)
+        if e is not None:
+            tables.append(e)
     try:
         from ..synth import site  # noqa: F401  (the synthetic dark site, once the synth package has it)
     except ImportError:
@@ -339,6 +342,27 @@ def speed_table(seq, intr: Intrinsics, n: int = 150) -> Table:
         t.add(f"front end {fe_name}", ms, 1000.0 / ms)
     r = run_ours(frames, [f["grey"] for f in frames], intr, TrackConfig())
     t.add("RGB-D VO (klt, whole)", r["ms"], 1000.0 / r["ms"])
+    return t
+
+
+def euroc_speed(data_dir: Path) -> Table | None:
+    """Monocular VO on the EuRoC excerpt (752x480 cam0, undistorted): speed only, the drone stands still."""
+    src = data_dir / "euroc_v1_01_first50"
+    if not src.is_dir():
+        return None
+    from ..io.open import open_sequence
+    from ..track.config import TrackConfig
+    from ..track.stage import make_tracker, run_tracker, sequence_frames
+
+    seq = open_sequence(src)
+    tr = make_tracker(TrackConfig(), seq.intrinsics, "mono")
+    res = run_tracker(tr, sequence_frames(seq, None, use_depth=False))
+    ms = float(np.mean([r.ms for r in res]))
+    t = Table("Monocular VO on the EuRoC excerpt (speed only; 1.7 cm of motion, no two-view start expected)",
+              ["frames", "ms/frame", "frames/s", "median tracked", "statuses"])
+    st = [r.status for r in res]
+    t.add(len(res), ms, 1000.0 / ms, float(np.median([r.tracked for r in res[1:]])),
+          ", ".join(f"{k} {st.count(k)}" for k in ("tracked", "relocalised", "lost", "new_segment") if st.count(k)))
     return t
 
 

@@ -30,7 +30,7 @@ from .config import FuseConfig
 
 log = logging.getLogger(__name__)
 
-VERSION = 1
+VERSION = 2
 
 
 def match_poses(seq_timestamps: np.ndarray, trajectory: Trajectory, max_dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -196,7 +196,7 @@ class TSDFVolume:
             cols = np.asarray(m.vertex_colors)
             if len(cols):
                 m.vertex_colors = o3d.utility.Vector3dVector(np.clip(cols, 0.0, 1.0))
-        return m
+        return canonical_mesh_order(m)
 
     def extract_point_cloud(self, weight_threshold: float = 3.0):
         """Zero-crossing points with normals and colours (legacy ``open3d.geometry.PointCloud``)."""
@@ -207,6 +207,9 @@ class TSDFVolume:
         p = self.vbg.extract_point_cloud(float(weight_threshold)).to_legacy()
         if len(p.colors):
             p.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(p.colors), 0.0, 1.0))
+        if len(p.points):
+            order = np.lexsort(np.round(np.asarray(p.points), 6).T[::-1])
+            p = p.select_by_index(order.tolist())
         return p
 
     def stats(self) -> dict:
@@ -225,3 +228,31 @@ class TSDFVolume:
             "voxel_size": self.voxel_size,
             "trunc_m": self.voxel_size * self.trunc_voxels,
         }
+
+
+def canonical_mesh_order(mesh):
+    """Sort vertices (by position) and triangles, so identical fusions write identical files.
+
+    The hash map of the VoxelBlockGrid visits blocks in an order that changes from run to run;
+    without this the same surface is written with its vertices permuted.
+    """
+    import open3d as o3d
+
+    V = np.asarray(mesh.vertices)
+    F = np.asarray(mesh.triangles)
+    if len(V) == 0:
+        return mesh
+    order = np.lexsort(np.round(V, 6).T[::-1])
+    inv = np.empty_like(order)
+    inv[order] = np.arange(len(order))
+    F2 = inv[F]
+    # rotate each triangle so its smallest index comes first (keeps the winding), then sort rows
+    k = np.argmin(F2, axis=1)
+    F2 = np.stack([F2[np.arange(len(F2)), (k + j) % 3] for j in range(3)], axis=1) if len(F2) else F2
+    F2 = F2[np.lexsort(F2.T[::-1])] if len(F2) else F2
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V[order]), o3d.utility.Vector3iVector(F2.astype(np.int32)))
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    if mesh.has_vertex_normals():
+        out.vertex_normals = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_normals)[order])
+    return out
