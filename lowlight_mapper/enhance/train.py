@@ -129,7 +129,7 @@ def train(cfg: TrainConfig, data: str | Path, out: str | Path, resume: str | Pat
     from ..errors import InputError
     from ..progress import progress
     from .losses import LossWeights, StructureFeatures, UVLELoss, VGG16Features
-    from .uvle import UVLENet, apply_maps, estimate_maps_fast, save_weights
+    from .uvle import UVLENet, apply_maps, save_weights
 
     cfg.validate()
     out = Path(out)

@@ -15,6 +15,7 @@ class RefineConfig:
     min_track_length: int = 2  # keyframe observations needed to triangulate a track
     min_tri_angle_deg: float = 1.5  # monocular / no-depth tracks: smallest triangulation angle kept
     max_reproj_error_px: float = 4.0  # observations further than this from their point are dropped
+    depth_edge_check: bool = False  # RGB-D with the recording: drop observation depths on depth edges (dark kitchen: 3.68 -> 3.62 cm, +10 s)
     depth_min_m: float = 0.1  # RGB-D: depths outside [min, max] are not used to initialise points
     depth_max_m: float = 8.0
     loss: str = "cauchy"  # robust loss of bundle adjustment: trivial | soft_l1 | cauchy | huber
@@ -34,6 +35,10 @@ class RefineConfig:
     loop_features: int = 1000  # ORB features per keyframe
     loop_max_per_keyframe: int = 2  # loops accepted per query keyframe
     loop_pnp_threshold_px: float = 3.0  # RANSAC threshold of the PnP / essential check
+    loop_depth_residuals: bool = False  # RGB-D: loop matches' measured depth also as BA residuals (else seed only)
+    pgo_sigma_m: float = 0.02  # pose graph: odometry edge std, metres (model units for monocular)
+    pgo_sigma_deg: float = 0.5  # pose graph: odometry edge std, degrees
+    pgo_loop_sigma_scale: float = 1.0  # loop edges' std relative to odometry edges' (> 1: trust loops less)
     # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
     incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written

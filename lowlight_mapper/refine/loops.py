@@ -92,10 +92,25 @@ class SparseDepth:
         if self.depth_loader is not None and k not in self._cache:
             self._cache[k] = self.depth_loader(k)
         d = self._cache.get(k)
-        if d is not None:
-            x = np.clip(np.round(uv[:, 0]).astype(int), 0, d.shape[1] - 1)
-            y = np.clip(np.round(uv[:, 1]).astype(int), 0, d.shape[0] - 1)
-            return d[y, x].astype(np.float64)
+        if d is not None:  # median of a 5x5 window; none at depth edges (corners often sit on them)
+            x = np.round(uv[:, 0]).astype(int)
+            y = np.round(uv[:, 1]).astype(int)
+            win = []
+            for dy in range(-2, 3):
+                for dx in range(-2, 3):
+                    win.append(d[np.clip(y + dy, 0, d.shape[0] - 1), np.clip(x + dx, 0, d.shape[1] - 1)])
+            w = np.stack(win, 1).astype(np.float64)
+            w[w <= 0] = np.nan
+            import warnings
+
+            n_ok = np.isfinite(w).sum(1)
+            w[n_ok == 0] = 0.0  # no valid depth at all: median 0 (rejected below) without all-NaN warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(w, 1)
+                spread = np.nanmax(w, 1) - np.nanmin(w, 1)
+            ok = (n_ok >= 13) & (spread < 0.03 * med)
+            return np.where(ok, med, 0.0)
         from scipy.spatial import cKDTree
 
         ids = self.points_kf[k]
@@ -240,6 +255,7 @@ def optimise_pose_graph(
     sigma_log_scale: float = 0.01,
     sim3: bool = False,
     fixed: int = 0,
+    loop_sigma_scale: float = 1.0,
 ) -> np.ndarray:
     """SE(3) (or, monocular, Sim(3)) pose-graph optimisation; edges ``(i, j, i_from_j)``; new (K, 4, 4) poses.
 
@@ -263,9 +279,10 @@ def optimise_pose_graph(
     ei = np.array([e[0] for e in edges])
     ej = np.array([e[1] for e in edges])
     Zinv = _sim3_inv(np.stack([e[2] for e in edges]))
-    wr = 1.0 / np.radians(sigma_rot_deg)
-    wt = 1.0 / sigma_trans_m
-    ws = 1.0 / sigma_log_scale
+    ks = np.r_[np.ones(n_odo), np.full(len(loops), loop_sigma_scale)][:, None]  # loop edges: looser or tighter
+    wr = 1.0 / (np.radians(sigma_rot_deg) * ks)
+    wt = 1.0 / (sigma_trans_m * ks)
+    ws = 1.0 / (sigma_log_scale * ks[:, 0])
     dof = 7 if sim3 else 6
     free = np.array([k for k in range(K) if k != fixed])
     col = -np.ones(K, np.int64)

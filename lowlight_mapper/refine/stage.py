@@ -83,7 +83,7 @@ class _Model:
                 et += [ids, ids]
                 eu += [lp.uv_a, lp.uv_b]
                 ed += [lp.depth_a, np.zeros(n)]
-                er += [np.full(n, bool(lp.depth_is_measured)), np.zeros(n, bool)]
+                er += [np.full(n, bool(lp.depth_is_measured and self.cfg.loop_depth_residuals)), np.zeros(n, bool)]
             obs_kf, obs_track, obs_uv, obs_depth = (np.concatenate(ek), np.concatenate(et), np.concatenate(eu),
                                                     np.concatenate(ed))
             residual = np.concatenate(er)
@@ -178,6 +178,11 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                    "segments_in": int(len(data.segments)), "loops_found": 0, "segments_merged": 0}
     timings: dict = {}
     kf_poses = data.kf_world_from_cam.copy()
+    depth_loader = _depth_loader(seq, data)
+    if cfg.depth_edge_check and depth_loader is not None and data.mode == "rgbd":
+        t = time.perf_counter()
+        stats["depth_at_edges_dropped"] = _drop_edge_depths(data, depth_loader)
+        timings["depth_check_s"] = round(time.perf_counter() - t, 3)
     model = _Model(cfg, data)
     stats["rgbd_scale"] = ("depth" if model.baseline else "") + ("+priors" if model.use_priors else "")
     stats["virtual_baseline_m"] = model.baseline
@@ -187,7 +192,6 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     n_seg = len(data.segments)
     want_merge = cfg.enabled and (cfg.incremental == "always" or (cfg.incremental == "auto" and n_seg > 1))
     load_grey = _grey_loader(frames, seq, data)
-    depth_loader = _depth_loader(seq, data)
     feat_cache: dict = {}  # keyframe ORB features, shared by segment merging and loop closure
     if want_merge:
         from .incremental import merge_segments
@@ -233,7 +237,9 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                     if mono:  # the scale drift between the loop's ends
                         Z[:3, :3] *= loop_scale(lp, data.intrinsics, depth_at)
                     edges.append((lp.kf_a, lp.kf_b, Z))
-                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges, sim3=mono)
+                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges, sim3=mono,
+                                             sigma_rot_deg=cfg.pgo_sigma_deg, sigma_trans_m=cfg.pgo_sigma_m,
+                                             loop_sigma_scale=cfg.pgo_loop_sigma_scale)
                 rec, st, ba2 = model.run(kf_pgo, found)
                 kf_poses = keyframe_poses(rec, K, kf_pgo)
                 ba["loop_ba"] = ba2
@@ -272,6 +278,28 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
             "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
                       "loops.txt", "stats.json"]}
+
+
+def _drop_edge_depths(data: TrackData, depth_loader) -> int:
+    """RGB-D: forget observation depths that sit on a depth edge (5x5 window spread > 3 %) or disagree
+    with the recording's depth there; corners like edges, and one pixel off an edge is the background."""
+    probe = SparseDepth(data.intrinsics, data.kf_world_from_cam, np.zeros((0, 3)), [], depth_loader=depth_loader)
+    dropped = 0
+    depth = data.obs_depth_m.copy()
+    for k in range(data.num_keyframes):
+        m = np.nonzero((data.obs_kf == k) & (depth > 0))[0]
+        if len(m) == 0:
+            continue
+        d = probe(k, data.obs_uv[m])
+        if not np.any(d > 0) and probe._cache.get(k) is None:
+            continue  # no depth image for this keyframe: keep the tracker's values
+        bad = ~((d > 0) & (np.abs(d - depth[m]) < 0.03 * d))
+        depth[m[bad]] = 0.0
+        dropped += int(bad.sum())
+        probe._cache.pop(k, None)
+    data.obs_depth_m = depth
+    log.info("depth check: %d of %d observation depths on depth edges dropped", dropped, int((data.obs_depth_m >= 0).sum()))
+    return dropped
 
 
 def _json(o):

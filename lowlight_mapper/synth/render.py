@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..geometry import Intrinsics
-from .darken import DarkenParams, encode, sensor
+from .darken import DarkenParams, _linear_to_u8_lut, encode, sensor
 from .site import Site
 from .textures import TextureAtlas
 
@@ -100,56 +100,146 @@ class Renderer:
         u, v = np.meshgrid(np.arange(k.width, dtype=np.float32), np.arange(k.height, dtype=np.float32))
         self._dirs_cam = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], 0).reshape(3, -1)
         self._dir_norm = np.sqrt((self._dirs_cam**2).sum(0)).astype(np.float32)
+        self._foot_scale = self._dir_norm * np.float32(1.0 / k.fx)  # pixel footprint per metre of depth
         from .darken import falloff_map
 
         self._falloff = falloff_map(k.height, k.width, self.camera.sensor, k.fx).reshape(-1)
         self._lamps = site.lamps
+        self.shadows = bool(shadows)
         self.shadow_size = int(shadow_size)
-        self._shadow = [self._shadow_cube(lp.position) for lp in site.lamps] if shadows else None
+        #: light-map texel size in metres: 20.48 m / shadow_size (512 -> 4 cm)
+        self.lightmap_texel_m = float(np.clip(20.48 / max(self.shadow_size, 1), 0.005, 2.0))
+        self._bake_lightmap()
+        self._lm_key = None
+        self._lm_rgb = None
 
-    def _shadow_cube(self, position) -> np.ndarray:
-        """(6 * S * S,) float32 distance from the lamp to the first surface, per cube-map texel.
+    # ------------------------------------------------------------------------------------------
+    # light maps: the lamps are static, so their irradiance (with shadows) is baked once per site
+    # ------------------------------------------------------------------------------------------
+    def _bake_lightmap(self) -> None:
+        """Bake each lamp's irradiance (inverse square, spot cone, range window, shadow) into light maps.
 
-        Faces in order +x -x +y -y +z -z; on the face of major axis a the texel coordinates are the
-        other two components (b, c) = (y, z) for x, (x, z) for y, (x, y) for z, divided by |major|.
+        Triangles sharing a plane and texture basis (the two halves of a quad, a wall face) share
+        one rectangular light map over their (u, v) bounding box with texels of
+        ``lightmap_texel_m``; texel centres span the box edge to edge, so bilinear lookups never
+        read outside it. Every texel stores, per lamp, the irradiance on the front side (towards
+        the triangle normal) and on the back side; the shadow term is one occlusion ray per lit
+        texel and lamp towards the lamp (exact, no cube-map quantisation). Per frame the maps are
+        combined into RGB with the lamps' flicker gains (one small matrix product) and each pixel
+        does a bilinear lookup on the side it sees.
         """
         import open3d as o3d
 
-        S = self.shadow_size
-        g = (np.arange(S, dtype=np.float32) + 0.5) / S * 2 - 1
-        vv, uu = np.meshgrid(g, g, indexing="ij")
-        one = np.ones_like(uu)
-        dirs = []
-        for a in range(3):
-            for sgn in (1.0, -1.0):
-                d = np.zeros((S, S, 3), np.float32)
-                b, c = {0: (1, 2), 1: (0, 2), 2: (0, 1)}[a]
-                d[..., a], d[..., b], d[..., c] = sgn * one, uu, vv
-                dirs.append(d.reshape(-1, 3))
-        d = np.concatenate(dirs)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        rays = np.concatenate([np.broadcast_to(np.asarray(position, np.float32), d.shape), d], axis=1)
-        t = self.scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, np.float32)))["t_hit"].numpy()
-        return np.where(np.isfinite(t), t, np.float32(1e4)).astype(np.float32)
+        site, tri = self.site, self._tri_index
+        V = site.vertices[site.triangles[tri]]  # (T, 3, 3)
+        tu, tv, uv0 = site.tri_u[tri], site.tri_v[tri], site.tri_uv0[tri]
+        nrm = site.triangle_normals()[tri]
+        uv = np.stack([np.einsum("tkj,tj->tk", V, tu) + uv0[:, :1], np.einsum("tkj,tj->tk", V, tv) + uv0[:, 1:]], -1)
+        # group triangles by plane and texture basis
+        off = np.einsum("tj,tj->t", nrm, V[:, 0])
+        key = np.round(np.concatenate([nrm, off[:, None], tu, tv, uv0], 1) * 1e4).astype(np.int64)
+        _, grp, = np.unique(key, axis=0, return_inverse=True)[:2]
+        grp = grp.reshape(-1)
+        G = int(grp.max()) + 1 if grp.size else 0
+        umin = np.full(G, np.inf)
+        vmin = np.full(G, np.inf)
+        umax = np.full(G, -np.inf)
+        vmax = np.full(G, -np.inf)
+        np.minimum.at(umin, grp, uv[..., 0].min(1))
+        np.minimum.at(vmin, grp, uv[..., 1].min(1))
+        np.maximum.at(umax, grp, uv[..., 0].max(1))
+        np.maximum.at(vmax, grp, uv[..., 1].max(1))
+        h = self.lightmap_texel_m
+        nu = np.clip(np.ceil((umax - umin) / h).astype(np.int64) + 1, 2, 4096)
+        nv = np.clip(np.ceil((vmax - vmin) / h).astype(np.int64) + 1, 2, 4096)
+        hu = np.maximum(umax - umin, 1e-9) / (nu - 1)
+        hv = np.maximum(vmax - vmin, 1e-9) / (nv - 1)
+        size = nu * nv
+        base = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+        N = int(size.sum())
+        # affine map (u, v) -> world point of each group, from its first triangle
+        first = np.zeros(G, np.int64)
+        first[grp[::-1]] = np.arange(len(grp))[::-1]
+        P0 = V[first, 0]
+        E = np.stack([V[first, 1] - P0, V[first, 2] - P0], -1)  # (G, 3, 2)
+        D = np.stack([uv[first, 1] - uv[first, 0], uv[first, 2] - uv[first, 0]], -1)  # (G, 2, 2): columns du, dv
+        A = E @ np.linalg.pinv(D)  # (G, 3, 2): d p / d (u, v)
+        # texel centres
+        g_of = np.repeat(np.arange(G), size)
+        k = np.arange(N) - base[g_of]
+        iu, iv = k % nu[g_of], k // nu[g_of]
+        du = umin[g_of] + iu * hu[g_of] - uv[first, 0, 0][g_of]
+        dv = vmin[g_of] + iv * hv[g_of] - uv[first, 0, 1][g_of]
+        P = P0[g_of] + A[g_of, :, 0] * du[:, None] + A[g_of, :, 1] * dv[:, None]  # (N, 3)
+        n = nrm[first][g_of]
+        L = len(self._lamps)
+        maps = np.zeros((2, N, max(L, 1)), np.float32)  # [front/back, texel, lamp]
+        for li, lamp in enumerate(self._lamps):
+            Lv = np.asarray(lamp.position, np.float64) - P
+            d2 = np.einsum("nj,nj->n", Lv, Lv)
+            d = np.sqrt(d2)
+            facing = np.einsum("nj,nj->n", n, Lv) / np.maximum(d, 1e-9)
+            w = np.abs(facing) / np.maximum(d2, 1e-12)
+            if lamp.cos_outer > -1:
+                cs = -(Lv @ np.asarray(lamp.direction, np.float64)) / np.maximum(d, 1e-9)
+                sp = np.clip((cs - lamp.cos_outer) / (lamp.cos_inner - lamp.cos_outer), 0.0, 1.0)
+                if lamp.cos_outer < 0:
+                    sp = np.where(cs > -1, sp, 0.0)
+                w *= sp * sp
+            win = np.clip(1.0 - (d2 / lamp.range_m**2) ** 2, 0.0, 1.0)
+            w *= win * win
+            lit = np.flatnonzero(w > 0)
+            if self.shadows and lit.size:
+                # visibility averaged over 2 x 2 points inside each texel: soft, anti-aliased shadow edges
+                # (a tripod flood light's head is ~20 cm: penumbrae of a few cm are what it casts)
+                side = (np.sign(facing[lit]) * 2e-3)[:, None]
+                gl = g_of[lit]
+                vis = np.zeros(lit.size)
+                for su, sv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+                    o = P[lit] + A[gl, :, 0] * (su * hu[gl])[:, None] + A[gl, :, 1] * (sv * hv[gl])[:, None]
+                    o += n[lit] * side
+                    dirs = np.asarray(lamp.position, np.float64) - o
+                    dist = np.linalg.norm(dirs, axis=1)
+                    dirs /= np.maximum(dist, 1e-9)[:, None]
+                    o += dirs * 1e-3
+                    rays = np.concatenate([o, dirs], 1).astype(np.float32)
+                    th = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+                    # blocked when something lies between (the lamp's own housing within 4 cm excepted)
+                    vis += th >= dist * 0.98 - 0.04
+                w[lit] *= vis * 0.25
+            front = facing > 0
+            maps[0, :, li] = np.where(front, w, 0.0)
+            maps[1, :, li] = np.where(front, 0.0, w)
+        self._lm_maps = maps.reshape(2 * N, -1)
+        self._lm_n = N
+        self._lm_intensity = np.asarray([lp.intensity for lp in self._lamps], np.float32).reshape(-1, 3)
+        # per-triangle lookup: base offset, row length, (u, v) origin and inverse texel size, max index
+        gt = grp
+        self._lm_base = base[gt].astype(np.int64)
+        self._lm_tab = np.stack([umin[gt], vmin[gt], 1.0 / hu[gt], 1.0 / hv[gt], nu[gt] - 1.0001, nv[gt] - 1.0001,
+                                 nu[gt].astype(np.float64)], 0).astype(np.float32)
+        self._table = np.concatenate([self._table, self._lm_tab], 0)
+        log.debug("light maps: %d groups, %d texels of %.3f m, %d lamps", G, N, h, L)
 
-    def _unshadowed(self, k: int, Lx, Ly, Lz, dist) -> np.ndarray:
-        """(P,) bool: the point at offset (Lx, Ly, Lz) = lamp - p sees lamp ``k``."""
-        S = self.shadow_size
-        ax, ay, az = np.abs(Lx), np.abs(Ly), np.abs(Lz)
-        isx = (ax >= ay) & (ax >= az)
-        isy = ~isx & (ay >= az)
-        isz = ~isx & ~isy
-        major = np.where(isx, ax, np.where(isy, ay, az))
-        # direction from the lamp to the point is -L
-        b = -np.where(isx, Ly, Lx)
-        c = -np.where(isz, Ly, Lz)
-        neg = np.where(isx, Lx > 0, np.where(isy, Ly > 0, Lz > 0))
-        face = np.where(isx, 0, np.where(isy, 2, 4)) + neg
-        inv = np.float32(0.5 * S) / np.maximum(major, np.float32(1e-6))
-        iu = np.clip(((b * inv) + np.float32(0.5 * S)).astype(np.int64), 0, S - 1)
-        iv = np.clip(((c * inv) + np.float32(0.5 * S)).astype(np.int64), 0, S - 1)
-        occ = np.take(self._shadow[k], (face * S + iv) * S + iu)
-        return dist <= occ * np.float32(1.02) + np.float32(0.04)
+    def lamp_gains(self, time_s: float) -> np.ndarray:
+        """(L,) flicker gain of each lamp at ``time_s`` (1 without flicker)."""
+        fl = self.site.config.flicker
+        if not fl:
+            return np.ones(len(self._lamps))
+        ph = np.asarray([lp.flicker_phase for lp in self._lamps], np.float64)
+        return 1.0 + fl * np.sin(2 * np.pi * 100.0 * time_s + ph)
+
+    def _lightmap_rgb(self, time_s: float) -> np.ndarray:
+        """(2 N, 3) float32 RGB irradiance of all lamps at ``time_s`` (cached while the gains stay)."""
+        g = self.lamp_gains(time_s)
+        key = tuple(np.round(g, 12))
+        if self._lm_key != key or self._lm_rgb is None:
+            if len(self._lamps):
+                self._lm_rgb = np.ascontiguousarray(self._lm_maps @ (self._lm_intensity * g[:, None].astype(np.float32)))
+            else:
+                self._lm_rgb = np.zeros((self._lm_maps.shape[0], 3), np.float32)
+            self._lm_key = key
+        return self._lm_rgb
 
     # ------------------------------------------------------------------------------------------
     def cast(self, world_from_cam: np.ndarray):
@@ -181,61 +271,73 @@ class Renderer:
         part[hit] = self.site.tri_part[self._tri_index[pid[hit].astype(np.int64)]]
         return part.reshape(self.K.height, self.K.width)
 
+    def _irradiance(self, G: np.ndarray, pid: np.ndarray, um: np.ndarray, vm: np.ndarray, back: np.ndarray,
+                    time_s: float) -> np.ndarray:
+        """(P, 3) lamp irradiance from the light maps: bilinear, on the side of the surface the camera sees."""
+        lm = self._lightmap_rgb(time_s)
+        x = um - G[12]
+        x *= G[14]
+        np.clip(x, 0.0, G[16], out=x)
+        y = vm - G[13]
+        y *= G[15]
+        np.clip(y, 0.0, G[17], out=y)
+        x0 = x.astype(np.int32)
+        y0 = y.astype(np.int32)
+        x -= x0
+        y -= y0
+        nu = G[18].astype(np.int64)
+        idx = np.take(self._lm_base, pid)
+        idx += y0 * nu
+        idx += x0
+        idx += back * np.int64(self._lm_n)
+        fx = x[:, None]
+        top = np.take(lm, idx, axis=0)
+        top += (np.take(lm, idx + 1, axis=0) - top) * fx
+        idx += nu
+        bot = np.take(lm, idx, axis=0)
+        bot += (np.take(lm, idx + 1, axis=0) - bot) * fx
+        top += (bot - top) * y[:, None]
+        return top
+
     def radiance(self, world_from_cam: np.ndarray, time_s: float = 0.0):
         """Linear scene radiance (P, 3), exact depth (P,) (0 = no hit), hit mask (P,), cos of incidence (P,)."""
         t, pid, d = self.cast(world_from_cam)
         hit = np.isfinite(t)
         z = np.where(hit, t, np.float32(0.0))
         pid = np.where(hit, pid, 0).astype(np.int64)
-        G = np.take(self._table, pid, axis=1)  # (12, P)
-        nx, ny, nz = G[0], G[1], G[2]
+        G = np.take(self._table, pid, axis=1)  # (19, P)
         dx, dy, dz = d[0], d[1], d[2]
         o = world_from_cam[:3, 3].astype(np.float32)
-        px, py, pz = o[0] + dx * z, o[1] + dy * z, o[2] + dz * z
-        dn = dx * nx + dy * ny + dz * nz
-        sgn = np.where(dn > 0, np.float32(-1.0), np.float32(1.0))  # two-sided: normal towards the camera
-        nx, ny, nz = nx * sgn, ny * sgn, nz * sgn
-        cos_view = np.abs(dn) / self._dir_norm
+        px = dx * z
+        px += o[0]
+        py = dy * z
+        py += o[1]
+        pz = dz * z
+        pz += o[2]
+        dn = dx * G[0]
+        dn += dy * G[1]
+        dn += dz * G[2]
+        back = dn > 0  # the camera sees the side opposite the normal (surfaces are two-sided)
+        cos_view = np.abs(dn)
+        cos_view /= self._dir_norm
         cos_view[~hit] = 0.0
-        um = px * G[3] + py * G[4] + pz * G[5] + G[6]
-        vm = px * G[7] + py * G[8] + pz * G[9] + G[10]
-        foot = z * self._dir_norm * np.float32(1.0 / self.K.fx) / np.maximum(cos_view, np.float32(0.25))
-        albedo = self.atlas.sample(G[11].astype(np.int64), um, vm, foot)  # (P, 3)
-        E = np.full((3, z.size), self.site.config.ambient, np.float32)
-        fl = self.site.config.flicker
-        for k, lamp in enumerate(self._lamps):
-            lx, ly, lz = (np.float32(c) for c in lamp.position)
-            Lx, Ly, Lz = lx - px, ly - py, lz - pz
-            d2 = Lx * Lx + Ly * Ly + Lz * Lz
-            facing = nx * Lx + ny * Ly + nz * Lz
-            # only points facing the lamp, inside its range (and cone) get light: work on those
-            m = (facing > 0) & (d2 < np.float32(lamp.range_m**2)) & hit
-            if lamp.cos_outer > -1:
-                ax, ay, az = (np.float32(c) for c in lamp.direction)
-                cone = -(Lx * ax + Ly * ay + Lz * az)
-                m &= cone * cone > np.float32(lamp.cos_outer**2) * d2
-                m &= cone > 0 if lamp.cos_outer >= 0 else True
-            idx = np.flatnonzero(m)
-            if idx.size == 0:
-                continue
-            lxs, lys, lzs, d2s = Lx[idx], Ly[idx], Lz[idx], d2[idx]
-            inv = 1.0 / np.sqrt(d2s)
-            w = facing[idx] * inv
-            if lamp.cos_outer > -1:
-                cs = cone[idx] * inv
-                sp = np.clip((cs - np.float32(lamp.cos_outer)) * np.float32(1.0 / (lamp.cos_inner - lamp.cos_outer)),
-                             0.0, 1.0)
-                w *= sp * sp
-            win = np.clip(1.0 - (d2s * np.float32(1.0 / lamp.range_m**2)) ** 2, 0.0, 1.0)
-            w *= win * win / d2s
-            if self._shadow is not None:
-                w *= self._unshadowed(k, lxs, lys, lzs, d2s * inv)
-            g = 1.0 + fl * np.sin(2 * np.pi * 100.0 * time_s + lamp.flicker_phase) if fl else 1.0
-            for c in range(3):
-                E[c, idx] += w * np.float32(lamp.intensity[c] * g)
-        rad = albedo * (E.T * np.float32(1 / np.pi))
-        rad[~hit] = self.camera.sky
-        return rad, z, hit, cos_view
+        um = px * G[3]
+        um += py * G[4]
+        um += pz * G[5]
+        um += G[6]
+        vm = px * G[7]
+        vm += py * G[8]
+        vm += pz * G[9]
+        vm += G[10]
+        foot = z * self._foot_scale
+        foot /= np.maximum(cos_view, np.float32(0.25))
+        albedo = self.atlas.sample(G[11].astype(np.int32), um, vm, foot)  # (P, 3)
+        E = self._irradiance(G, pid, um, vm, back, time_s)  # (P, 3)
+        E += np.float32(self.site.config.ambient)
+        E *= np.float32(1 / np.pi)
+        albedo *= E
+        albedo[~hit] = self.camera.sky
+        return albedo, z, hit, cos_view
 
     def render(self, world_from_cam: np.ndarray, time_s: float = 0.0, rng: np.random.Generator | None = None,
                index: int = 0) -> dict:
@@ -255,11 +357,41 @@ class Renderer:
         sig = sig.reshape(k.height, k.width, 3)
         if cam.blur_sigma_px > 0:
             sig = cv2.GaussianBlur(sig, (0, 0), cam.blur_sigma_px)
-        noisy = sensor(sig, rng, cam.sensor)
-        color = encode(noisy, cam.sensor)
+        color = self._expose(sig, rng)
         z = z.reshape(k.height, k.width)
         depth = self.noisy_depth(z, cosi.reshape(k.height, k.width), rng)
         return {"color_u8": color, "depth_m": depth, "depth_true_m": z, "linear": sig}
+
+    def _expose(self, sig: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Sensor noise and response of :mod:`.darken` on the linear image ``sig`` (not modified) -> u8.
+
+        With the Gaussian approximation (the renderer's default) this is :func:`.darken.sensor` and
+        :func:`.darken.encode` fused in place: ``y = gain x + sqrt(a x + b) N(0, 1)`` with
+        ``a = gain^2 / FW`` and ``b = (gain read / FW)^2`` (one normal draw per value, as there).
+        """
+        p = self.camera.sensor
+        if p.poisson:
+            return encode(sensor(sig, rng, p), p)
+        y = rng.standard_normal(sig.shape, dtype=np.float32)
+        fw, g = float(p.full_well_e), float(p.gain)
+        v = sig * np.float32(g * g / fw)
+        v += np.float32((g * p.read_noise_e / fw) ** 2)
+        np.sqrt(v, out=v)
+        y *= v
+        if g != 1.0:
+            np.multiply(sig, np.float32(g), out=v)
+            y += v
+        else:
+            y += sig
+        if p.black_level:
+            y += np.float32(p.black_level)
+        np.clip(y, 0.0, 1.0, out=y)
+        # encode(): LUT over sqrt(linear) in 4096 steps
+        lut = _linear_to_u8_lut(p)
+        np.sqrt(y, out=y)
+        y *= np.float32(len(lut) - 1)
+        y += np.float32(0.5)
+        return np.take(lut, y.astype(np.int32))
 
     def noisy_depth(self, z: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Apply the D435-like error model to exact depth ``z`` (H, W); 0 stays 0."""

@@ -233,7 +233,7 @@ class TextureAtlas:
                             np.asarray(means, np.float32))
 
     def sample(self, mat: np.ndarray, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
-        """Bilinear, mip-mapped albedo lookup.
+        """Bilinear, mip-mapped albedo lookup (tiles wrap around).
 
         Args:
             mat: (P,) material ids.
@@ -243,46 +243,74 @@ class TextureAtlas:
         Returns:
             (P, 3) float32 linear albedo.
         """
+        atlas, base, stride, inv_tile = self.padded
         mat = mat.astype(np.int32, copy=False)
-        inv_u = (1.0 / self.tile_m[:, 0]).astype(np.float32)[mat]
-        inv_v = (1.0 / self.tile_m[:, 1]).astype(np.float32)[mat]
+        inv_u = np.take(inv_tile[:, 0], mat)
+        inv_v = np.take(inv_tile[:, 1], mat)
         # mip level: log2(footprint / texel) rounded slightly down (sharper), clamped
-        ratio = footprint_m * inv_u * np.float32(self.size)
-        lvl = np.frexp(np.maximum(ratio * np.float32(1.23), np.float32(1.0)))[1] - 1  # floor(log2(ratio) + 0.3)
+        ratio = footprint_m * inv_u
+        ratio *= np.float32(self.size * 1.23)
+        np.maximum(ratio, np.float32(1.0), out=ratio)
+        lvl = np.frexp(ratio)[1]  # floor(log2(ratio * 1.23)) + 1
+        lvl -= 1
         np.minimum(lvl, self.levels - 1, out=lvl)
         lvl = lvl.astype(np.int32, copy=False)
-        ni = np.right_shift(np.int32(self.size), lvl)
-        nf = ni.astype(np.float32)
+        ml = mat * np.int32(self.levels)
+        ml += lvl
+        nf = np.take(self._nf, ml)
+        st = np.take(stride, ml)
+        # x in [0.5, n + 0.5): padded texel x0 in [0, n] holds tile texel x0 - 1 (wrapped), x0 + 1 <= n + 1
         x = u_m * inv_u
         x -= np.floor(x)
         x *= nf
-        x -= np.float32(0.5)
+        x += np.float32(0.5)
         y = v_m * inv_v
         y -= np.floor(y)
         y *= nf
-        y -= np.float32(0.5)
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        fx = (x - x0)[:, None]
-        fy = (y - y0)[:, None]
-        x0i = x0.astype(np.int32)
-        y0i = y0.astype(np.int32)
-        x0i += np.where(x0i < 0, ni, 0).astype(np.int32)  # x0 >= -1: wrap without integer modulo
-        y0i += np.where(y0i < 0, ni, 0).astype(np.int32)
-        x1i = x0i + 1
-        x1i[x1i >= ni] = 0
-        y1i = y0i + 1
-        y1i[y1i >= ni] = 0
-        b = self.base32[mat, lvl]
-        r0 = b + y0i.astype(np.int64) * ni
-        r1 = b + y1i.astype(np.int64) * ni
-        a = self.atlas_f32
-        top = np.take(a, r0 + x0i, axis=0)
-        top += (np.take(a, r0 + x1i, axis=0) - top) * fx
-        bot = np.take(a, r1 + x0i, axis=0)
-        bot += (np.take(a, r1 + x1i, axis=0) - bot) * fx
-        top += (bot - top) * fy
+        y += np.float32(0.5)
+        x0 = x.astype(np.int32)
+        y0 = y.astype(np.int32)
+        x -= x0
+        y -= y0
+        idx = np.take(base, ml)
+        idx += y0 * st
+        idx += x0
+        fx = x[:, None]
+        top = np.take(atlas, idx, axis=0)
+        top += (np.take(atlas, idx + 1, axis=0) - top) * fx
+        idx += st
+        bot = np.take(atlas, idx, axis=0)
+        bot += (np.take(atlas, idx + 1, axis=0) - bot) * fx
+        bot -= top
+        bot *= y[:, None]
+        top += bot
         return top
+
+    @property
+    def padded(self):
+        """(atlas (N, 3) float32, base (M * L,) int32, stride (M * L,) int32, 1 / tile size (M, 2) float32).
+
+        Every mip level of every tile stored with a one-texel wrapped border, so a bilinear lookup
+        needs no modulo: level l of material m starts at ``base[m * L + l]``, rows ``stride`` long.
+        """
+        if getattr(self, "_padded", None) is None:
+            a = self.atlas_f32
+            parts, base, stride, nfs = [], [], [], []
+            off = 0
+            for m in range(self.base.shape[0]):
+                for li in range(self.levels):
+                    n = self.size >> li
+                    tile = a[self.base[m, li]:self.base[m, li] + n * n].reshape(n, n, 3)
+                    pad = np.pad(tile, ((1, 1), (1, 1), (0, 0)), mode="wrap")
+                    parts.append(pad.reshape(-1, 3))
+                    base.append(off)
+                    stride.append(n + 2)
+                    nfs.append(n)
+                    off += pad.shape[0] * pad.shape[1]
+            self._nf = np.asarray(nfs, np.float32)
+            self._padded = (np.ascontiguousarray(np.concatenate(parts)), np.asarray(base, np.int32),
+                            np.asarray(stride, np.int32), (1.0 / self.tile_m).astype(np.float32))
+        return self._padded
 
     @property
     def base32(self) -> np.ndarray:
