@@ -263,3 +263,50 @@ def test_default_site_is_trackable_by_klt():
     assert np.mean(clean) > 0.75
     assert np.mean(raw_lit) > 0.75
     assert np.mean(raw_dark) < np.mean(raw_lit)
+
+
+def _exact_irradiance(r, T, time_s=0.0):
+    """Per-pixel reference: every lamp's irradiance at the hit point with one exact shadow ray each."""
+    import open3d as o3d
+
+    t, pid, d = r.cast(T)
+    hit = np.isfinite(t)
+    p = (d * np.where(hit, t, 0.0)).T.astype(np.float64) + T[:3, 3]
+    n = r.site.triangle_normals()[r._tri_index[np.where(hit, pid, 0).astype(np.int64)]]
+    n *= np.where((n * d.T).sum(1) > 0, -1.0, 1.0)[:, None]  # the side the camera sees
+    E = np.full((len(t), 3), r.site.config.ambient)
+    gains = r.lamp_gains(time_s)
+    for lamp, g in zip(r.site.lamps, gains):
+        L = np.asarray(lamp.position) - p
+        dist = np.linalg.norm(L, axis=1)
+        Ld = L / dist[:, None]
+        w = np.clip((n * Ld).sum(1), 0, None) / dist**2
+        cs = -(Ld @ np.asarray(lamp.direction))
+        w *= np.clip((cs - lamp.cos_outer) / (lamp.cos_inner - lamp.cos_outer), 0, 1) ** 2
+        w *= np.clip(1 - (dist / lamp.range_m) ** 4, 0, 1) ** 2
+        if r.shadows:
+            o = p + n * 2e-3 + Ld * 1e-3
+            th = r.scene.cast_rays(o3d.core.Tensor(np.hstack([o, Ld]).astype(np.float32)))["t_hit"].numpy()
+            w *= th >= dist * 0.98 - 0.04
+        E += (w * g)[:, None] * np.asarray(lamp.intensity)
+    E[~hit] = 0.0
+    return E, hit
+
+
+def test_baked_light_maps_match_per_pixel_lighting(site):
+    """The light maps reproduce the lamps' exact per-pixel irradiance; with shadows, up to soft texel-wide edges."""
+    K = d435_intrinsics(160, 120)
+    ts, T, _ = robot_poses(site.loop_xy, 300, seed=0)
+    no_shadow = Renderer(site, K, shadows=False, shadow_size=256)  # 8 cm texels
+    shadowed = Renderer(site, K, shadow_size=512)  # 4 cm texels
+    for i in (0, 90, 210):
+        ref, hit = _exact_irradiance(no_shadow, T[i])
+        E = no_shadow.irradiance(T[i])
+        rel = np.abs(E - ref).sum(1)[hit] / ref.sum(1)[hit]
+        assert np.median(rel) < 1e-3 and np.percentile(rel, 99) < 0.03  # bilinear over smooth fall-off
+        ref_s, _ = _exact_irradiance(shadowed, T[i])
+        Es = shadowed.irradiance(T[i])
+        assert np.abs(Es - ref_s).mean() < 0.03 * ref_s.mean()  # only shadow edges differ
+        assert np.median(np.abs(Es - ref_s).sum(1)[hit] / ref_s.sum(1)[hit]) < 1e-3
+        # and the shadows are there: far below the unshadowed light in some lit pixels
+        assert (Es.sum(1) < 0.5 * E.sum(1))[hit].mean() > 0.02

@@ -403,9 +403,12 @@ def _colmap(spec: dict) -> dict:
             frames.append((fr.index, fr.timestamp, grey))
         traj, info = colmap_peer(frames, seq.intrinsics, Path(spec["out"]), step=1)
         wall = time.perf_counter() - t0
+        sparse = Path(spec["out"]) / "sparse"
+        models = sum(1 for d in sparse.iterdir() if d.is_dir()) if sparse.is_dir() else 0
         res: dict[str, Any] = {"frames": n, "wall_s": wall, "e2e_s": info["seconds"], "images": info["images"],
-                               "registered": info["registered"], "segments": 1 if info["registered"] else 0}
+                               "registered": info["registered"], "segments": models}
         res.update(trajectory_metrics(traj, seq.groundtruth, n))
+        res["ate_se3_m"] = None  # monocular: COLMAP's scale is arbitrary, a rigid fit means nothing
         res["with_pose"] = info["registered"] / max(info["images"], 1)  # share of the images it was given
         return res
     finally:
@@ -667,7 +670,8 @@ def bench_tables(seqs: list[SeqSpec], systems: list[SystemSpec], work: Path, see
         f"refined trajectory (ours: 30_refine/trajectory.tum); RPE: translation RMSE over 1 s after the Sim(3) scale. "
         f"'runs': {seeds} seed(s) of track.seed for our systems{' (--quick: fewer seeds)' if quick else ''}; Open3D "
         f"is deterministic, COLMAP runs once. 'with pose %': frames with a pose (COLMAP: share of the images it was "
-        f"given, every 3rd frame). ms/f: stage seconds from the run's .stage.json over all frames of the recording "
+        f"given, every 3rd frame, in its largest model; 'segments': the models it made; no SE(3) ATE, its scale is "
+        f"arbitrary). ms/f: stage seconds from the run's .stage.json over all frames of the recording "
         f"(Open3D: odometry and TSDF; COLMAP: feature extraction + matching + mapping, over all frames, i.e. 1/3 of "
         f"its per-image cost). e2e = enhance + track + refine + fuse (ours; export/evaluate/report only in 'wall s'); "
         f"'e2e / duration' < 1 is faster than real time. Times and memory are those of the first run of each system, "

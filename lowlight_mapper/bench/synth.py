@@ -69,11 +69,9 @@ def run(args) -> list[Table]:
     ts, T, speed = robot_poses(site.loop_xy, 300, seed=0)
     idx = np.linspace(0, 299, n_speed).astype(int)
     r.render(T[0], ts[0])  # warm up
-    parts = {"ray cast (Open3D RaycastingScene)": 0.0, "texture + lamps + shadows": 0.0,
+    parts = {"ray cast (Open3D RaycastingScene)": 0.0, "texture + baked lamps/shadows": 0.0,
              "optics + sensor noise + response": 0.0, "depth errors (D435 model)": 0.0}
     import cv2
-
-    from ..synth.darken import encode, sensor
 
     cam = r.camera
     for i in idx:
@@ -84,22 +82,32 @@ def run(args) -> list[Table]:
         c = time.perf_counter()
         sig = (rad * (np.float32(cam.exposure) * r._falloff[:, None])).reshape(480, 640, 3)
         sig = cv2.GaussianBlur(sig, (0, 0), cam.blur_sigma_px)
-        encode(sensor(sig, np.random.default_rng(int(i)), cam.sensor), cam.sensor)
+        r._expose(sig, np.random.default_rng(int(i)))
         d = time.perf_counter()
         r.noisy_depth(z.reshape(480, 640), cosi.reshape(480, 640), np.random.default_rng(0))
         e = time.perf_counter()
         parts["ray cast (Open3D RaycastingScene)"] += b - a
-        parts["texture + lamps + shadows"] += max((c - b) - (b - a), 0.0)
+        parts["texture + baked lamps/shadows"] += max((c - b) - (b - a), 0.0)
         parts["optics + sensor noise + response"] += d - c
         parts["depth errors (D435 model)"] += e - d
+    cpu0 = time.process_time()
+    for i in idx:
+        r.render(T[i], ts[i], index=int(i))
+    cpu_ms = 1000 * (time.process_time() - cpu0) / len(idx)
     tab = Table("synth: generation speed, 640x480 (ms per frame)", ["step", "ms/frame"],
                 notes=[f"Load average {load:.1f} on {os.cpu_count()} cores while measuring (the machine is shared): "
                        "figures are upper bounds of an idle machine's.",
-                       f"site {t_site:.2f} s, renderer setup (textures, shadow cube maps) {t_setup:.2f} s, "
-                       f"{len(site.triangles)} triangles, {len(site.lamps)} lamps."])
+                       f"site {t_site:.2f} s, renderer setup (textures, light-map bake with shadow rays) {t_setup:.2f} s, "
+                       f"{len(site.triangles)} triangles, {len(site.lamps)} lamps, {r._lm_n} light-map texels of "
+                       f"{100 * r.lightmap_texel_m:.0f} cm.",
+                       "CPU time per frame: process CPU time of the one-thread loop (all threads of the process), "
+                       "less loaded than wall time; 2 cores / CPU time is the frame rate an idle 2-core machine "
+                       "could reach with 2 workers."])
     for k, v in parts.items():
         tab.add(k, 1000 * v / len(idx))
-    tab.add("total (one thread)", 1000 * sum(parts.values()) / len(idx))
+    tab.add("total (one thread, wall)", 1000 * sum(parts.values()) / len(idx))
+    tab.add("CPU time per frame (ms)", cpu_ms)
+    tab.add("2 cores / CPU time: frames/s an idle 2-core machine could reach", 2000.0 / max(cpu_ms, 1e-9))
     for w in (1, 2):
         a = time.perf_counter()
         for _ in render_frames(r, ts[idx], T[idx], workers=w):
@@ -123,6 +131,7 @@ def run(args) -> list[Table]:
     finally:
         for side in tmp.parent.glob(".synth_bench.*"):
             side.unlink()
+    tab.notes.append(f"load average {os.getloadavg()[0]:.1f} at the end of the speed runs.")
     tables.append(tab)
 
     # ---- what a KLT front end sees, depth errors ---------------------------------------------

@@ -30,7 +30,8 @@ def register(sub) -> None:
     p.add_argument("--no-depth-noise", action="store_true", help="exact depth (no RealSense error model)")
     p.add_argument("--texture-size", type=int, default=None, choices=[128, 256, 512, 1024],
                    help="texels per texture tile side (default 512)")
-    p.add_argument("--shadow-size", type=int, default=512, help="shadow cube-map texels per side (0 = no shadows)")
+    p.add_argument("--shadow-size", type=int, default=512,
+                   help="light/shadow map texel = 20.48 m / N (512: 4 cm; 0 = no shadows)")
     p.add_argument("--workers", type=int, default=None, help="frames rendered at once (default: threads, max 4)")
     p.add_argument("--contact-sheet", default=None, metavar="PNG",
                    help="also write a contact sheet of 8 frames along the path (read back from the recording)")

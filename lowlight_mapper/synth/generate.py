@@ -81,7 +81,8 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
         moved_wall_offset_m: the "second visit": one east-bay wall moved along +y.
         site, path, camera, depth_noise: full parameter sets (defaults otherwise).
         workers: frames rendered at once (default: CPU threads, at most 4).
-        shadow_size: texels per side of each lamp's shadow cube map (0 = no shadows).
+        shadow_size: light-map resolution: texels of 20.48 m / shadow_size (512: 4 cm) for the baked
+            lamp light and shadows (0 = no shadows, lamps unshadowed at 128: 16 cm texels).
 
     Returns:
         The path written.
@@ -105,7 +106,7 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
     pcfg = path or PathConfig()
     K = d435_intrinsics(width, height)
     t0 = time.perf_counter()
-    renderer = Renderer(s, K, camera, depth_noise, shadows=shadow_size > 0, shadow_size=max(shadow_size, 16))
+    renderer = Renderer(s, K, camera, depth_noise, shadows=shadow_size > 0, shadow_size=shadow_size or 128)
     ts, poses, speed = robot_poses(s.loop_xy, frames, pcfg, seed=seed)
     log.info("site seed %d: %d triangles, %d lamps; path %.1f m at %.2f m/s; setup %.1f s", seed,
              len(s.triangles), len(s.lamps), speed * frames / pcfg.rate_hz, speed, time.perf_counter() - t0)

@@ -7,6 +7,13 @@ flicker) plus weak ambient, a slight optical blur, then the sensor of :mod:`.dar
 read noise in electrons, sRGB response, 8 bits). Ray directions are ``R @ (x, y, 1)`` so the ray
 parameter at the hit is the camera z (metric depth) directly.
 
+The lamps are static, so their light is baked once per site into light maps (one rectangle of
+``lightmap_texel_m`` texels per planar face, 4 cm by default, irradiance of every lamp on both
+sides of the face, shadows from one occlusion ray per lamp at 2 x 2 points per texel: soft
+edges of about a texel, like the penumbra of a 20 cm flood-light head). A frame then costs one
+primary ray cast, a texture lookup and a light-map lookup per pixel; flicker is a per-frame gain
+per lamp applied to the maps (see :meth:`Renderer._bake_lightmap`).
+
 Depth follows the Intel RealSense D400 error model (Grunnet-Jepsen et al., "Projectors for Intel
 RealSense depth cameras D4xx", and Intel's "Tuning depth cameras for best performance", 2018):
 RMS error ``z^2 * subpixel / (focal_px * baseline_m)``, with the D435 baseline 50 mm, a depth
@@ -105,13 +112,14 @@ class Renderer:
 
         self._falloff = falloff_map(k.height, k.width, self.camera.sensor, k.fx).reshape(-1)
         self._lamps = site.lamps
+        #: Embree threads per primary ray cast (0 = all); frames are parallel across workers already
+        self.nthreads = 0
         self.shadows = bool(shadows)
         self.shadow_size = int(shadow_size)
         #: light-map texel size in metres: 20.48 m / shadow_size (512 -> 4 cm)
         self.lightmap_texel_m = float(np.clip(20.48 / max(self.shadow_size, 1), 0.005, 2.0))
         self._bake_lightmap()
-        self._lm_key = None
-        self._lm_rgb = None
+        self._lm_cache = None
 
     # ------------------------------------------------------------------------------------------
     # light maps: the lamps are static, so their irradiance (with shadows) is baked once per site
@@ -183,8 +191,6 @@ class Renderer:
             if lamp.cos_outer > -1:
                 cs = -(Lv @ np.asarray(lamp.direction, np.float64)) / np.maximum(d, 1e-9)
                 sp = np.clip((cs - lamp.cos_outer) / (lamp.cos_inner - lamp.cos_outer), 0.0, 1.0)
-                if lamp.cos_outer < 0:
-                    sp = np.where(cs > -1, sp, 0.0)
                 w *= sp * sp
             win = np.clip(1.0 - (d2 / lamp.range_m**2) ** 2, 0.0, 1.0)
             w *= win * win
@@ -233,13 +239,15 @@ class Renderer:
         """(2 N, 3) float32 RGB irradiance of all lamps at ``time_s`` (cached while the gains stay)."""
         g = self.lamp_gains(time_s)
         key = tuple(np.round(g, 12))
-        if self._lm_key != key or self._lm_rgb is None:
-            if len(self._lamps):
-                self._lm_rgb = np.ascontiguousarray(self._lm_maps @ (self._lm_intensity * g[:, None].astype(np.float32)))
-            else:
-                self._lm_rgb = np.zeros((self._lm_maps.shape[0], 3), np.float32)
-            self._lm_key = key
-        return self._lm_rgb
+        cache = self._lm_cache  # (key, rgb), replaced as a whole: safe with worker threads
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        if len(self._lamps):
+            rgb = np.ascontiguousarray(self._lm_maps @ (self._lm_intensity * g[:, None].astype(np.float32)))
+        else:
+            rgb = np.zeros((self._lm_maps.shape[0], 3), np.float32)
+        self._lm_cache = (key, rgb)
+        return rgb
 
     # ------------------------------------------------------------------------------------------
     def cast(self, world_from_cam: np.ndarray):
@@ -248,11 +256,17 @@ class Renderer:
 
         R = world_from_cam[:3, :3].astype(np.float32)
         o = world_from_cam[:3, 3].astype(np.float32)
-        d = R @ self._dirs_cam  # (3, P)
+        # d = R @ (x, y, 1) written out (no BLAS call: its thread pool only costs here)
+        x, y = self._dirs_cam[0], self._dirs_cam[1]
+        d = np.empty_like(self._dirs_cam)
+        for i in range(3):
+            np.multiply(x, R[i, 0], out=d[i])
+            d[i] += y * R[i, 1]
+            d[i] += R[i, 2]
         rays = np.empty((d.shape[1], 6), np.float32)
         rays[:, :3] = o
         rays[:, 3:] = d.T
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         t = ans["t_hit"].numpy()
         pid = ans["primitive_ids"].numpy()
         return t, pid, d
@@ -298,6 +312,21 @@ class Renderer:
         bot += (np.take(lm, idx + 1, axis=0) - bot) * fx
         top += (bot - top) * y[:, None]
         return top
+
+    def irradiance(self, world_from_cam: np.ndarray, time_s: float = 0.0) -> np.ndarray:
+        """(P, 3) irradiance (ambient + baked lamps with shadows) at the surface each pixel sees, on its side."""
+        t, pid, d = self.cast(world_from_cam)
+        hit = np.isfinite(t)
+        z = np.where(hit, t, np.float32(0.0))
+        pid = np.where(hit, pid, 0).astype(np.int64)
+        G = np.take(self._table, pid, axis=1)
+        p = d * z + world_from_cam[:3, 3, None].astype(np.float32)
+        um = (G[3:6] * p).sum(0) + G[6]
+        vm = (G[7:10] * p).sum(0) + G[10]
+        back = (d * G[0:3]).sum(0) > 0
+        E = self._irradiance(G, pid, um, vm, back, time_s) + np.float32(self.site.config.ambient)
+        E[~hit] = 0.0
+        return E
 
     def radiance(self, world_from_cam: np.ndarray, time_s: float = 0.0):
         """Linear scene radiance (P, 3), exact depth (P,) (0 = no hit), hit mask (P,), cos of incidence (P,)."""
@@ -401,24 +430,39 @@ class Renderer:
         if not dn.enabled:
             return z.astype(np.float32)
         h, w = z.shape
-        sigma = np.float32(dn.k_per_m) * z * z
+        z = np.asarray(z, np.float32)
         lo = rng.standard_normal((max(h // 8, 1), max(w // 8, 1))).astype(np.float32)
         corr = cv2.resize(lo, (w, h), interpolation=cv2.INTER_CUBIC)
-        corr *= np.float32(1.0) / max(float(corr.std()), 1e-6)  # unit variance after interpolation
+        # unit variance after interpolation, then the correlated share of the variance
+        corr *= np.float32(np.sqrt(dn.correlated_fraction) / max(float(corr.std()), 1e-6))
         white = rng.standard_normal((h, w), dtype=np.float32)
-        a, b = np.sqrt(dn.correlated_fraction), np.sqrt(1 - dn.correlated_fraction)
-        out = z + sigma * (np.float32(a) * corr + np.float32(b) * white)
-        bad = (z < dn.min_depth_m) | (z > dn.max_depth_m) | (cos_incidence < np.cos(np.radians(dn.grazing_deg)))
-        # depth edges: compare with left and upper neighbours
-        jump = np.zeros_like(bad)
+        white *= np.float32(np.sqrt(1 - dn.correlated_fraction))
+        corr += white
+        corr *= z
+        corr *= z
+        corr *= np.float32(dn.k_per_m)  # sigma = k z^2
+        out = corr
+        out += z
+        bad = z < np.float32(dn.min_depth_m)
+        bad |= z > np.float32(dn.max_depth_m)
+        bad |= cos_incidence < np.float32(np.cos(np.radians(dn.grazing_deg)))
+        # depth edges: a jump of more than edge_rel between horizontal or vertical neighbours marks both
         rel = np.float32(dn.edge_rel)
-        dz_x = np.abs(np.diff(z, axis=1)) > rel * np.minimum(z[:, 1:], z[:, :-1]) + 1e-6
-        dz_y = np.abs(np.diff(z, axis=0)) > rel * np.minimum(z[1:], z[:-1]) + 1e-6
-        jump[:, 1:] |= dz_x
-        jump[:, :-1] |= dz_x
-        jump[1:] |= dz_y
-        bad |= jump
+        for ax in (1, 0):
+            z0, z1 = (z[:, :-1], z[:, 1:]) if ax == 1 else (z[:-1], z[1:])
+            jump = np.subtract(z1, z0)
+            np.abs(jump, out=jump)
+            m = np.minimum(z0, z1)
+            m *= rel
+            m += np.float32(1e-6)
+            j = jump > m
+            if ax == 1:
+                bad[:, 1:] |= j
+                bad[:, :-1] |= j
+            else:
+                bad[1:] |= j
+                bad[:-1] |= j
         if dn.dropout > 0:
             bad |= rng.random((h, w), dtype=np.float32) < dn.dropout
-        out[bad] = 0.0
-        return out.astype(np.float32)
+        np.putmask(out, bad, np.float32(0.0))
+        return out
