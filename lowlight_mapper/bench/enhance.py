@@ -188,6 +188,10 @@ class _Cache:
 
     def _path(self, method: str):
         w = self.wdigest if method.startswith("uvle") else "-"
+        if method.startswith("uvle"):  # the Eq. 2 reading is part of the key (weights v2 changed the default)
+            from ..enhance.config import EnhanceConfig
+
+            w += "-" + EnhanceConfig().update
         return self.dir / f"{method}-{'quick' if self.quick else 'full'}-v{CACHE_VERSION}-{w}.json"
 
     def get(self, method: str):

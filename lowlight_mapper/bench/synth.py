@@ -97,7 +97,8 @@ def run(args) -> list[Table]:
     tab = Table("synth: generation speed, 640x480 (ms per frame)", ["step", "ms/frame"],
                 notes=[f"Load average {load:.1f} on {os.cpu_count()} cores while measuring (the machine is shared): "
                        "figures are upper bounds of an idle machine's.",
-                       f"site {t_site:.2f} s, renderer setup (textures, light-map bake with shadow rays) {t_setup:.2f} s, "
+                       f"site {t_site:.2f} s, renderer setup (textures, light-map bake with shadow rays) "
+                       f"{t_setup:.2f} s, "
                        f"{len(site.triangles)} triangles, {len(site.lamps)} lamps, {r._lm_n} light-map texels of "
                        f"{100 * r.lightmap_texel_m:.0f} cm.",
                        "CPU time per frame: process CPU time of the one-thread loop (all threads of the process), "

@@ -294,9 +294,7 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
                 speed.add(enh, ems)
             runs = [run_ours(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
             _row(acc, seq_name, "ours (klt)", enh, runs, frames)
-            if enh not in peer_enhancers and dark:
-                continue
-            for p in peers:
+            for p in (peers if (enh in peer_enhancers or not dark) else ()):
                 if p in ("klt-lowq", "orb"):
                     runs = [run_ours(frames, greys, intr, replace(base, frontend=p, seed=s)) for s in range(pseeds)]
                     _row(acc, seq_name, f"ours ({p} front end)", enh, runs, frames)

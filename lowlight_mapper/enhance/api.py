@@ -3,8 +3,11 @@
 Methods (``EnhanceConfig.method``):
 
 ``uvle`` / ``uvle-fast``
-    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 8) and upsampled
-    bilinearly; the ``iterations`` updates run at full resolution. This is the pipeline default,
+    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 8). With the default
+    ``update: illumination`` the ``iterations`` updates run on the frame at that resolution and the
+    resulting gain is upsampled bilinearly onto the full-resolution frame (Retinex: the frame is
+    divided by a smooth illumination); with ``update: bounded``/``log`` the maps are upsampled and
+    the updates run per pixel at full resolution (the paper-literal reading). This is the pipeline default,
     because full-resolution inference of the net costs hundreds of ms per 640x480 frame on a
     2-core CPU while the fast path runs at > 100 frames/s with feature metrics within a few per
     cent (see ``docs/notes/enhance.md``). ``uvle-fast`` is the same path under the name the issue
@@ -182,15 +185,20 @@ class UVLEEnhancer(Enhancer):
     def reset(self) -> None:
         self._prev = None
 
-    def maps_lowres(self, x):
-        """``(B, n, h, w)`` maps at the estimation resolution for ``(B, 1, H, W)`` input."""
+    def small_frame(self, x):
+        """``(B, 1, h, w)``: the frame at the maps' resolution (area-downscaled by ``downscale``)."""
         import torch.nn.functional as F
 
+        if self.downscale <= 1:
+            return x
+        h, w = x.shape[-2:]
+        hs, ws = max(1, round(h / self.downscale)), max(1, round(w / self.downscale))
+        return F.interpolate(x, size=(hs, ws), mode="area")
+
+    def maps_lowres(self, x, small=None):
+        """``(B, n, h, w)`` maps at the estimation resolution for ``(B, 1, H, W)`` input."""
         n = self.cfg.iterations
-        if self.downscale > 1:
-            h, w = x.shape[-2:]
-            hs, ws = max(1, round(h / self.downscale)), max(1, round(w / self.downscale))
-            x = F.interpolate(x, size=(hs, ws), mode="area")
+        x = self.small_frame(x) if small is None else small
         if self.dev.type == "cpu":
             import torch
 
@@ -217,7 +225,7 @@ class UVLEEnhancer(Enhancer):
         import torch
         import torch.nn.functional as F
 
-        from .uvle import apply_maps
+        from .uvle import apply_maps, apply_maps_illumination
 
         out: list[np.ndarray] = []
         n = self.cfg.iterations
@@ -228,9 +236,17 @@ class UVLEEnhancer(Enhancer):
                 j += 1
             with torch.inference_mode():
                 x = _stack(greys[i:j], self.dev)
-                maps = self._smooth(self.maps_lowres(x)) if n > 0 else None
+                small = self.small_frame(x)
+                maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
                 if maps is None:
                     out += [g.copy() for g in greys[i:j]]
+                elif self.cfg.update == "illumination":
+                    if self.dev.type == "cpu":
+                        out += [_apply_gain_cpu(g, sm[0], m, n) for g, sm, m in
+                                zip(greys[i:j], small.numpy(), maps.numpy())]
+                    else:
+                        y = apply_maps_illumination(x, small, maps, n)
+                        out += list(y[:, 0].float().cpu().numpy())
                 elif self.dev.type == "cpu":
                     # CPU: OpenCV's bilinear resize (same half-pixel convention as F.interpolate with
                     # align_corners=False) and in-place numpy updates are ~3x faster than torch here
@@ -242,6 +258,28 @@ class UVLEEnhancer(Enhancer):
                     out += list(y[:, 0].float().cpu().numpy())
             i = j
         return out
+
+
+def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray, n: int) -> np.ndarray:
+    """``illumination`` reading on CPU: bounded updates on the ``(h, w)`` small frame, gain upsampled."""
+    import cv2
+
+    from .uvle import GAIN_EPS
+
+    y = small.astype(np.float32, copy=True)
+    t = np.empty_like(y)
+    for k in range(n):
+        np.subtract(1.0, y, out=t)
+        t *= y
+        t *= maps_small[k]
+        y += t
+    gain = (y + GAIN_EPS) / (small + GAIN_EPS)
+    h, w = grey.shape
+    if gain.shape != (h, w):
+        gain = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
+    out = grey * gain
+    np.clip(out, 0.0, 1.0, out=out)
+    return out
 
 
 def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str) -> np.ndarray:

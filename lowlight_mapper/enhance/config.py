@@ -20,7 +20,9 @@ class EnhanceConfig:
     iterations: int = 5  # UVLE-Net: number n of reflectance maps applied (0..8)
     downscale: int = 8  # uvle-fast: estimate the maps at 1/downscale and upsample them
     weights: Optional[str] = None  # UVLE-Net weights file; null = the shipped weights
-    update: str = "bounded"  # Eq. 2 reading: bounded (I + R I (1 - I)) | log (log I - log L)
+    # Eq. 2 reading: illumination (bounded curve on the frame at 1/downscale, applied as a smooth gain;
+    # default, see enhance/uvle.py) | bounded (per pixel: I + R I (1 - I), the paper-literal reading) | log
+    update: str = "illumination"
     temporal_smoothing: float = 0.0  # 0..1 exponential smoothing of the maps over frames
     gamma: float = 0.45  # gamma method: exponent
     clahe_clip: float = 2.0  # CLAHE clip limit
@@ -31,8 +33,8 @@ class EnhanceConfig:
     def validate(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.update not in ("bounded", "log"):
-            raise ValueError(f"update must be bounded or log, got {self.update!r}")
+        if self.update not in ("illumination", "bounded", "log"):
+            raise ValueError(f"update must be illumination, bounded or log, got {self.update!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.batch_size < 1:

@@ -20,6 +20,21 @@ The image is then enhanced iteratively with the first ``n`` maps (Eq. 2 of the p
     the map is monotone in the input (it preserves the order of neighbouring pixels, hence corner
     responses keep their sign) and its gain is largest in the dark and vanishes towards white.
     This is why it is the default: clipping destroys gradients, which is what the tracker needs.
+``illumination`` (pipeline default since weights v2; a documented reading, see below)
+    The same bounded curve, but evaluated on the *illumination* image: the frame at the maps'
+    resolution (area-downscaled by ``downscale``), i.e. ``Ib_i = Ib_(i-1) + R_i Ib_(i-1) (1 -
+    Ib_(i-1))`` on the low-resolution frame ``Ib_0``, and the full-resolution frame is multiplied by
+    the resulting gain ``G = (Ib_n + eps) / (Ib_0 + eps)`` (eps = 2/255), upsampled bilinearly:
+    ``I_n = clip(I_0 G, 0, 1)``. This is Eq. 2 read as Retinex proper: ``L_i`` is an illumination,
+    smooth in space (what L_isl asks of the maps), and dividing by it scales the reflectance
+    (local contrast, corners) instead of re-shaping it. The per-pixel ``bounded`` reading compresses
+    the contrast of bright regions (slope ``1 - R`` near white, five times over) and stretches
+    the darkest grey levels (slope up to ``2^n``), so quantisation steps and noise in dark areas
+    outrank real texture in bright ones; measured on a validation split of darkened kitchen frames
+    (``docs/notes/enhance.md``) this reading gives 10-20 % more ground-truth-confirmed KLT tracks
+    at the dark levels. At ``downscale = 1`` it is ``bounded`` up to eps near black. The paper-literal per-pixel
+    reading stays available as ``update: bounded`` (training always uses ``bounded``: the two
+    readings agree on the patch means the exposure loss sees).
 ``log``
     ``L_i = exp(-R_i)``, i.e. ``I_i = clip(I_(i-1) * exp(R_i), 0, 1)``: a pure multiplicative
     Retinex gain per iteration (up to e per step); it can saturate, hence the clip.
@@ -43,7 +58,9 @@ log = logging.getLogger(__name__)
 WEIGHTS_FORMAT = "uvle-net"
 WEIGHTS_VERSION = 1
 MAX_ITERATIONS = 8
-UPDATES = ("bounded", "log")
+UPDATES = ("bounded", "log")  # per-pixel readings (apply_maps)
+READINGS = ("illumination", "bounded", "log")  # inference readings (EnhanceConfig.update)
+GAIN_EPS = 2.0 / 255.0
 
 
 def apply_maps(image: torch.Tensor, maps: torch.Tensor, n: int, update: str = "bounded") -> torch.Tensor:
@@ -70,6 +87,24 @@ def apply_maps(image: torch.Tensor, maps: torch.Tensor, n: int, update: str = "b
         else:
             x = torch.clamp(x * torch.exp(r), 0.0, 1.0)
     return x
+
+
+def apply_maps_illumination(image: torch.Tensor, small: torch.Tensor, maps_small: torch.Tensor, n: int) -> torch.Tensor:
+    """The ``illumination`` reading: bounded updates on the low-resolution frame, applied as a gain.
+
+    Args:
+        image: ``(B, 1, H, W)`` in [0, 1]. small: ``(B, 1, h, w)`` the frame at the maps' resolution
+            (area-downscaled ``image``). maps_small: ``(B, >=n, h, w)`` maps in [-1, 1].
+        n: iterations, 0..8.
+
+    Returns:
+        ``(B, 1, H, W)`` in [0, 1]: ``clip(image * upsample((Ib_n + eps) / (Ib_0 + eps)))``.
+    """
+    ys = apply_maps(small, maps_small, n, "bounded")
+    gain = (ys + GAIN_EPS) / (small + GAIN_EPS)
+    if gain.shape[-2:] != image.shape[-2:]:
+        gain = F.interpolate(gain, size=image.shape[-2:], mode="bilinear", align_corners=False)
+    return torch.clamp(image * gain, 0.0, 1.0)
 
 
 def estimate_maps_fast(net: "UVLENet", image: torch.Tensor, downscale: int) -> torch.Tensor:
@@ -132,7 +167,8 @@ class UVLENet(nn.Module):
         Args:
             image: ``(B, 1, H, W)`` float32 in [0, 1] (grey; linear scaling of uint8 / 255).
             n: iterations (maps applied), 0..8; the paper uses 5.
-            update: ``"bounded"`` (default, stays in [0, 1]) or ``"log"``.
+            update: ``"bounded"`` (default here, stays in [0, 1]), ``"log"`` or ``"illumination"``
+                (gain of the bounded curve on the frame at 1/downscale; see the module docstring).
             downscale: estimate the maps at ``1/downscale`` and upsample them bilinearly (fast
                 path); the iterations always run at full resolution.
 
@@ -147,6 +183,13 @@ class UVLENet(nn.Module):
         """
         if image.dim() != 4 or image.shape[1] != 1:
             raise ValueError(f"expected (B, 1, H, W), got {tuple(image.shape)}")
+        if update == "illumination":
+            small = image
+            if downscale > 1:
+                h, w = image.shape[-2:]
+                small = F.interpolate(image, size=(max(1, round(h / downscale)), max(1, round(w / downscale))), mode="area")
+            maps = self.maps(small)
+            return apply_maps_illumination(image, small, maps, n), maps
         maps = estimate_maps_fast(self, image, downscale)
         return apply_maps(image, maps, n, update), maps
 

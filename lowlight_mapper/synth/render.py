@@ -131,8 +131,8 @@ class Renderer:
         one rectangular light map over their (u, v) bounding box with texels of
         ``lightmap_texel_m``; texel centres span the box edge to edge, so bilinear lookups never
         read outside it. Every texel stores, per lamp, the irradiance on the front side (towards
-        the triangle normal) and on the back side; the shadow term is one occlusion ray per lit
-        texel and lamp towards the lamp (exact, no cube-map quantisation). Per frame the maps are
+        the triangle normal) and on the back side; the shadow term is the mean of four occlusion
+        rays towards the lamp from 2 x 2 points inside each lit texel. Per frame the maps are
         combined into RGB with the lamps' flicker gains (one small matrix product) and each pixel
         does a bilinear lookup on the side it sees.
         """
@@ -146,8 +146,7 @@ class Renderer:
         # group triangles by plane and texture basis
         off = np.einsum("tj,tj->t", nrm, V[:, 0])
         key = np.round(np.concatenate([nrm, off[:, None], tu, tv, uv0], 1) * 1e4).astype(np.int64)
-        _, grp, = np.unique(key, axis=0, return_inverse=True)[:2]
-        grp = grp.reshape(-1)
+        grp = np.unique(key, axis=0, return_inverse=True)[1].reshape(-1)
         G = int(grp.max()) + 1 if grp.size else 0
         umin = np.full(G, np.inf)
         vmin = np.full(G, np.inf)
