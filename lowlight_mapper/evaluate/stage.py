@@ -35,7 +35,7 @@ from .config import EvaluateConfig
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 
 
 def _num(x):
@@ -163,6 +163,13 @@ def mesh_metrics(cfg: EvaluateConfig, seq, mesh_path: Path, gt_mesh: Path, world
     return out
 
 
+def _has_poses(path: Path) -> bool:
+    try:
+        return any(ln.strip() and not ln.lstrip().startswith("#") for ln in path.read_text().splitlines())
+    except OSError:
+        return False
+
+
 def evaluate_stage(cfg: EvaluateConfig, seq, run: dict, out_dir: str | Path) -> dict:
     """Evaluate a run against ``seq.groundtruth`` / ``seq.gt_mesh_path``; writes ``metrics.json``."""
     out_dir = Path(out_dir)
@@ -174,6 +181,7 @@ def evaluate_stage(cfg: EvaluateConfig, seq, run: dict, out_dir: str | Path) -> 
     metrics["enhancement"] = enhance_summary(run.get("10_enhance"))
     n_frames = len(seq)
     world_from_est = np.eye(4)
+    tm = None
     if gt is not None and len(gt):
         gt.write_tum(out_dir / "groundtruth.tum", header="ground truth of the recording (world_from_cam)")
         est_file = None
@@ -183,8 +191,19 @@ def evaluate_stage(cfg: EvaluateConfig, seq, run: dict, out_dir: str | Path) -> 
                 break
         if est_file is None:
             raise StageError("evaluate: the run has no trajectory.tum (20_track / 30_refine)")
-        est = Trajectory.read_tum(est_file)
-        tm = _trajectory_metrics(cfg, est, gt)
+        est = Trajectory.read_tum(est_file) if _has_poses(est_file) else None
+        try:
+            if est is None:
+                raise InputError(est_file, "no poses (tracking never initialised)")
+            tm = _trajectory_metrics(cfg, est, gt)
+        except InputError as e:
+            # too few poses to align (e.g. a monocular run that never initialised): say so, go on
+            log.warning("trajectory not evaluated: %s", e)
+            metrics["trajectory"] = str(est_file)
+            metrics["trajectory_not_evaluated"] = str(e)
+            metrics["pose_coverage"] = round((0 if est is None else len(est)) / n_frames, 4) if n_frames else None
+            tm = None
+    if gt is not None and len(gt) and tm is not None:
         a = tm.pop("_ate")
         world_from_est = a.alignment.matrix()
         if getattr(seq, "has_depth", False):

@@ -37,7 +37,7 @@ from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 
 
 def _image_names(data: TrackData) -> list[str]:
@@ -171,6 +171,9 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     cfg.validate()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    few = _too_few_keyframes(Path(track_dir))
+    if few is not None:
+        return _pass_through(Path(track_dir), out_dir, few, t0)
     data = load_track_dir(track_dir)
     K = data.num_keyframes
     stats: dict = {"mode": data.mode, "keyframes": K, "frames_with_pose": len(data.trajectory),
@@ -276,6 +279,60 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     return {"keyframes": K, "frames": len(traj), "points": stats["points"], "loops_found": stats["loops_found"],
             "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
             "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
+            "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
+                      "loops.txt", "stats.json"]}
+
+
+def _too_few_keyframes(track_dir: Path) -> int | None:
+    """Number of keyframes when it is under 2 (nothing to bundle-adjust), else None."""
+    npz = track_dir / "tracks.npz"
+    if not npz.is_file():
+        return None  # load_track_dir raises the precise error
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            k = len(z["kf_frames"]) if "kf_frames" in z.files else None
+    except (ValueError, OSError):
+        return None
+    return k if k is not None and k < 2 else None
+
+
+def _pass_through(track_dir: Path, out_dir: Path, n_kf: int, t0: float) -> dict:
+    """Fewer than two keyframes (e.g. a monocular camera that never moved enough to initialise):
+    nothing to refine. Keep the VO trajectory as it is, write an empty model, say so in the stats."""
+    import pycolmap
+
+    from ..geometry import Intrinsics, Trajectory
+
+    reason = f"only {n_kf} keyframe(s) in {track_dir / 'tracks.npz'}: nothing to refine, VO poses kept"
+    log.warning("refine: %s", reason)
+    src = track_dir / "trajectory.tum"
+    traj = Trajectory.read_tum(src) if src.is_file() and src.stat().st_size > 0 else None
+    try:
+        lines = [ln for ln in src.read_text().splitlines() if ln.strip() and not ln.startswith("#")] if traj is None else []
+    except OSError:
+        lines = []
+    if traj is not None:
+        traj.write_tum(out_dir / "trajectory.tum", header="not refined: " + reason)
+    else:
+        _write_text(out_dir / "trajectory.tum", "# not refined: " + reason + "\n" + "\n".join(lines))
+    rec = pycolmap.Reconstruction()
+    ij = track_dir / "intrinsics.json"
+    if ij.is_file():
+        k = Intrinsics.from_dict(json.loads(ij.read_text()))
+        cam = pycolmap.Camera(model="PINHOLE", width=k.width, height=k.height, params=[k.fx, k.fy, k.cx, k.cy],
+                              camera_id=1)
+        rec.add_camera(cam)
+    (out_dir / "sparse").mkdir(exist_ok=True)
+    rec.write(str(out_dir / "sparse"))
+    _write_text(out_dir / "sparse.ply", "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\n"
+                "property float y\nproperty float z\nend_header\n")
+    _write_text(out_dir / "loops.txt", "# kf_a kf_b frame_a frame_b inliers similarity  (keyframe indices into tracks.npz)\n")
+    n = 0 if traj is None else len(traj)
+    stats = {"skipped": reason, "keyframes": n_kf, "frames_out": n, "points": 0, "loops_found": 0,
+             "segments_merged": 0, "time": {"total_s": round(time.perf_counter() - t0, 3)}}
+    _write_text(out_dir / "stats.json", json.dumps(stats, indent=2) + "\n")
+    return {"keyframes": n_kf, "frames": n, "points": 0, "loops_found": 0, "segments_merged": 0,
+            "skipped": reason, "seconds": stats["time"]["total_s"],
             "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
                       "loops.txt", "stats.json"]}
 
