@@ -191,7 +191,7 @@ class _Cache:
         if method.startswith("uvle"):  # the Eq. 2 reading is part of the key (weights v2 changed the default)
             from ..enhance.config import EnhanceConfig
 
-            w += "-" + EnhanceConfig().update
+            w += f"-{EnhanceConfig().update}-g{EnhanceConfig().max_gain:g}"
         return self.dir / f"{method}-{'quick' if self.quick else 'full'}-v{CACHE_VERSION}-{w}.json"
 
     def get(self, method: str):

@@ -7,7 +7,8 @@ Methods (``EnhanceConfig.method``):
     ``update: illumination`` the ``iterations`` updates run on the frame at that resolution and the
     resulting gain is upsampled bilinearly onto the full-resolution frame (Retinex: the frame is
     divided by a smooth illumination); with ``update: bounded``/``log`` the maps are upsampled and
-    the updates run per pixel at full resolution (the paper-literal reading). This is the pipeline default,
+    the updates run per pixel at full resolution (the paper-literal reading). ``max_gain`` (default
+    5, 0 = off = the paper) limits the output to ``max_gain`` x the input: a documented deviation. This is the pipeline default,
     because full-resolution inference of the net costs hundreds of ms per 640x480 frame on a
     2-core CPU while the fast path runs at > 100 frames/s with feature metrics within a few per
     cent (see ``docs/notes/enhance.md``). ``uvle-fast`` is the same path under the name the issue
@@ -242,25 +243,28 @@ class UVLEEnhancer(Enhancer):
                     out += [g.copy() for g in greys[i:j]]
                 elif self.cfg.update == "illumination":
                     if self.dev.type == "cpu":
-                        out += [_apply_gain_cpu(g, sm[0], m, n) for g, sm, m in
+                        out += [_apply_gain_cpu(g, sm[0], m, n, self.cfg.max_gain) for g, sm, m in
                                 zip(greys[i:j], small.numpy(), maps.numpy())]
                     else:
-                        y = apply_maps_illumination(x, small, maps, n)
+                        y = apply_maps_illumination(x, small, maps, n, self.cfg.max_gain)
                         out += list(y[:, 0].float().cpu().numpy())
                 elif self.dev.type == "cpu":
                     # CPU: OpenCV's bilinear resize (same half-pixel convention as F.interpolate with
                     # align_corners=False) and in-place numpy updates are ~3x faster than torch here
-                    out += [_apply_cpu(g, m, n, self.cfg.update) for g, m in zip(greys[i:j], maps.numpy())]
+                    out += [_apply_cpu(g, m, n, self.cfg.update, self.cfg.max_gain) for g, m in zip(greys[i:j], maps.numpy())]
                 else:
                     if maps.shape[-2:] != x.shape[-2:]:
                         maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
                     y = apply_maps(x, maps, n, self.cfg.update)
+                    if self.cfg.max_gain > 0:
+                        y = torch.minimum(y, (x + GAIN_EPS) * self.cfg.max_gain - GAIN_EPS)
                     out += list(y[:, 0].float().cpu().numpy())
             i = j
         return out
 
 
-def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray, n: int) -> np.ndarray:
+def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray, n: int,
+                    max_gain: float = 0.0) -> np.ndarray:
     """``illumination`` reading on CPU: bounded updates on the ``(h, w)`` small frame, gain upsampled."""
     import cv2
 
@@ -274,6 +278,8 @@ def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray,
         t *= maps_small[k]
         y += t
     gain = (y + GAIN_EPS) / (small + GAIN_EPS)
+    if max_gain > 0:
+        np.minimum(gain, np.float32(max_gain), out=gain)
     h, w = grey.shape
     if gain.shape != (h, w):
         gain = cv2.resize(gain, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -282,7 +288,7 @@ def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray,
     return out
 
 
-def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str) -> np.ndarray:
+def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str, max_gain: float = 0.0) -> np.ndarray:
     """Upsample ``(n, h, w)`` maps to the grey image's size and apply the ``n`` updates in place."""
     import cv2
 
@@ -305,6 +311,8 @@ def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str) ->
             np.exp(r, out=t)
             y *= t
             np.clip(y, 0.0, 1.0, out=y)
+    if max_gain > 0:
+        np.minimum(y, (grey + GAIN_EPS) * np.float32(max_gain) - GAIN_EPS, out=y)
     return y
 
 

@@ -23,6 +23,9 @@ class EnhanceConfig:
     # Eq. 2 reading: illumination (bounded curve on the frame at 1/downscale, applied as a smooth gain;
     # default, see enhance/uvle.py) | bounded (per pixel: I + R I (1 - I), the paper-literal reading) | log
     update: str = "illumination"
+    # UVLE-Net gain limit: output <= max_gain x input (0 = off = the paper). A documented deviation
+    # (like CLAHE's clip limit): stops noise-dominated near-black regions being lifted to E = 0.6
+    max_gain: float = 5.0
     temporal_smoothing: float = 0.0  # 0..1 exponential smoothing of the maps over frames
     gamma: float = 0.45  # gamma method: exponent
     clahe_clip: float = 2.0  # CLAHE clip limit
@@ -37,6 +40,8 @@ class EnhanceConfig:
             raise ValueError(f"update must be illumination, bounded or log, got {self.update!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.max_gain != 0 and self.max_gain < 1.0:
+            raise ValueError(f"max_gain must be 0 (off) or >= 1, got {self.max_gain}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0 <= self.iterations <= 8:

@@ -35,6 +35,14 @@ The image is then enhanced iteratively with the first ``n`` maps (Eq. 2 of the p
     at the dark levels. At ``downscale = 1`` it is ``bounded`` up to eps near black. The paper-literal per-pixel
     reading stays available as ``update: bounded`` (training always uses ``bounded``: the two
     readings agree on the patch means the exposure loss sees).
+
+Gain limit (``EnhanceConfig.max_gain``, default 5; a DEVIATION from the paper, 0 = off = the
+paper): the enhanced frame is at most ``max_gain`` times the input (for ``illumination`` the
+smooth gain is clamped before upsampling; per pixel otherwise). Like CLAHE's clip limit it stops
+the net from lifting near-black, noise-dominated regions (shadowed cupboards, unlit bays) to the
+exposure level E = 0.6 of well-lit ones: there the gain multiplies sensor noise and quantisation
+steps into strong false corners that outrank real texture. Chosen on a validation split (kitchen
+frames and photos the benchmark does not use), see ``docs/notes/enhance.md``.
 ``log``
     ``L_i = exp(-R_i)``, i.e. ``I_i = clip(I_(i-1) * exp(R_i), 0, 1)``: a pure multiplicative
     Retinex gain per iteration (up to e per step); it can saturate, hence the clip.
@@ -89,19 +97,24 @@ def apply_maps(image: torch.Tensor, maps: torch.Tensor, n: int, update: str = "b
     return x
 
 
-def apply_maps_illumination(image: torch.Tensor, small: torch.Tensor, maps_small: torch.Tensor, n: int) -> torch.Tensor:
+def apply_maps_illumination(image: torch.Tensor, small: torch.Tensor, maps_small: torch.Tensor, n: int,
+                            max_gain: float = 0.0) -> torch.Tensor:
     """The ``illumination`` reading: bounded updates on the low-resolution frame, applied as a gain.
 
     Args:
         image: ``(B, 1, H, W)`` in [0, 1]. small: ``(B, 1, h, w)`` the frame at the maps' resolution
             (area-downscaled ``image``). maps_small: ``(B, >=n, h, w)`` maps in [-1, 1].
         n: iterations, 0..8.
+        max_gain: if > 0, the gain is clamped to at most this (``EnhanceConfig.max_gain``, a
+            documented deviation from the paper; 0 = the paper, no limit).
 
     Returns:
         ``(B, 1, H, W)`` in [0, 1]: ``clip(image * upsample((Ib_n + eps) / (Ib_0 + eps)))``.
     """
     ys = apply_maps(small, maps_small, n, "bounded")
     gain = (ys + GAIN_EPS) / (small + GAIN_EPS)
+    if max_gain > 0:
+        gain = torch.clamp(gain, max=max_gain)
     if gain.shape[-2:] != image.shape[-2:]:
         gain = F.interpolate(gain, size=image.shape[-2:], mode="bilinear", align_corners=False)
     return torch.clamp(image * gain, 0.0, 1.0)
