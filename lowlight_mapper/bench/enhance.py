@@ -165,6 +165,19 @@ def static_sequence(data, n: int = 10, index: int = 200, level: str = "dark", se
             for i in range(n)]
 
 
+class LinearGain:
+    """Reference enhancer for the tables: ``clip(gain * x)`` (what UVLE-Net becomes where its gain limit binds)."""
+
+    def __init__(self, gain: float):
+        self.gain = float(gain)
+
+    def reset(self) -> None:
+        pass
+
+    def enhance_f32(self, grey_u8: np.ndarray) -> np.ndarray:
+        return np.clip(grey_u8.astype(np.float32) / 255.0 * self.gain, 0.0, 1.0)
+
+
 CACHE_VERSION = 1  # bump when a metric or the data selection changes
 
 
@@ -273,6 +286,21 @@ def run(args) -> list[Table]:
         st.add(m, ms640[0], ms640[1], ms752[0], ms752[1], 2000.0 / max(ms640[1], 1e-3), fl["mean_change"],
                fl["lowpass_change"], fl["relative_change"])
         log.info("bench enhance: %s done in %.0f s", m, time.time() - t0)
+    if "uvle" in methods:  # reference row: a plain linear gain equal to UVLE-Net's gain limit (not a peer)
+        from ..enhance.config import EnhanceConfig
+
+        g = EnhanceConfig().max_gain
+        if g > 0:
+            ref = LinearGain(g)
+            lvl = {lv: kitchen_eval(ref, pairs_geo, dark[lv]) for lv in LEVELS}
+            ph = photos_eval(ref, photos)
+            name = f"linear x{g:g} (reference, not a peer)"
+            kt.add(name, *[lvl[lv]["confirmed"] for lv in LEVELS], *[lvl[lv]["share"] for lv in LEVELS],
+                   lvl["dark"]["corners_x_coverage"], lvl["dark"]["brightness"])
+            pt.add(name, ph["corners"], ph["coverage"], ph["corners_x_coverage"], ph["repeatability"], ph["gradient"],
+                   ph["brightness"], ph["exposure_error"])
+            kt.notes.append(f"linear x{g:g}: the input times {g:g}, clipped; UVLE-Net's gain limit (enhance.max_gain) is "
+                            f"{g:g}, so where the limit binds over the whole frame UVLE-Net equals this row.")
     if "uvle" in methods:  # temporal smoothing variant
         enh = make_enhancer("uvle", weights, temporal_smoothing=0.5)
         fl = flicker(enhance_all(enh, static))

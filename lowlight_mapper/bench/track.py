@@ -317,10 +317,8 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
         e = euroc_speed(data_dir)
         if e is not None:
             tables.append(e)
-    try:
-        from ..synth import site  # noqa: F401  (the synthetic dark site, once the synth package has it)
-    except ImportError:
-        acc.notes.append("synthetic dark site: skipped (lowlight_mapper.synth has no site generator in this build).")
+    acc.notes.append("synthetic dark site: measured through the whole pipeline in `lowlight-mapper bench pipeline` "
+                     "(tracker ATE before refinement is its `vo_ate` column).")
     return tables
 
 

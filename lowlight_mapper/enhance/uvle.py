@@ -12,14 +12,14 @@ Architecture (Table 1 of the paper), grey input ``(B, 1, H, W)`` in [0, 1]::
     R  = Tanh(Conv8(cat(x4, x7)))   8 ch = reflectance maps R_1..R_8 in [-1, 1]
 
 The image is then enhanced iteratively with the first ``n`` maps (Eq. 2 of the paper,
-``log I_i = log I_(i-1) - log L_i``). Two readings of ``L_i`` are implemented:
+``log I_i = log I_(i-1) - log L_i``). Three readings of ``L_i`` are implemented:
 
-``bounded`` (default)
+``bounded`` (``apply_maps``' default, used in training; the paper-literal per-pixel reading)
     ``L_i = 1 / (1 + R_i (1 - I_(i-1)))``, i.e. ``I_i = I_(i-1) + R_i I_(i-1) (1 - I_(i-1))``.
     With ``R_i`` in [-1, 1] every iterate stays in [0, 1] without clipping: no pixel saturates,
     the map is monotone in the input (it preserves the order of neighbouring pixels, hence corner
     responses keep their sign) and its gain is largest in the dark and vanishes towards white.
-    This is why it is the default: clipping destroys gradients, which is what the tracker needs.
+    This is why it was chosen over ``log``: clipping destroys gradients, which the tracker needs.
 ``illumination`` (pipeline default since weights v2; a documented reading, see below)
     The same bounded curve, but evaluated on the *illumination* image: the frame at the maps'
     resolution (area-downscaled by ``downscale``), i.e. ``Ib_i = Ib_(i-1) + R_i Ib_(i-1) (1 -
@@ -32,9 +32,13 @@ The image is then enhanced iteratively with the first ``n`` maps (Eq. 2 of the p
     the darkest grey levels (slope up to ``2^n``), so quantisation steps and noise in dark areas
     outrank real texture in bright ones; measured on a validation split of darkened kitchen frames
     (``docs/notes/enhance.md``) this reading gives 10-20 % more ground-truth-confirmed KLT tracks
-    at the dark levels. At ``downscale = 1`` it is ``bounded`` up to eps near black. The paper-literal per-pixel
-    reading stays available as ``update: bounded`` (training always uses ``bounded``: the two
-    readings agree on the patch means the exposure loss sees).
+    at the dark levels. At ``downscale = 1`` it is ``bounded`` up to eps near black. The
+    paper-literal per-pixel reading stays available as ``update: bounded``. Training always uses ``bounded``; this
+    reading applies the same learned curve to the illumination instead of to every pixel.
+
+``log``
+    ``L_i = exp(-R_i)``, i.e. ``I_i = clip(I_(i-1) * exp(R_i), 0, 1)``: a pure multiplicative
+    Retinex gain per iteration (up to e per step); it can saturate, hence the clip.
 
 Gain limit (``EnhanceConfig.max_gain``, default 5; a DEVIATION from the paper, 0 = off = the
 paper): the enhanced frame is at most ``max_gain`` times the input (for ``illumination`` the
@@ -43,9 +47,8 @@ the net from lifting near-black, noise-dominated regions (shadowed cupboards, un
 exposure level E = 0.6 of well-lit ones: there the gain multiplies sensor noise and quantisation
 steps into strong false corners that outrank real texture. Chosen on a validation split (kitchen
 frames and photos the benchmark does not use), see ``docs/notes/enhance.md``.
-``log``
-    ``L_i = exp(-R_i)``, i.e. ``I_i = clip(I_(i-1) * exp(R_i), 0, 1)``: a pure multiplicative
-    Retinex gain per iteration (up to e per step); it can saturate, hence the clip.
+Where it binds over a whole frame (very dark input) the result is a plain linear gain; the net
+shapes the gain only where its curve stays below the limit (the benchmark shows both).
 
 Weights are versioned: a file holds ``{"format": "uvle-net", "version": 1, "state_dict": ...,
 "meta": {...}}`` (tensors and plain types only) and is read with ``torch.load(weights_only=True)``.

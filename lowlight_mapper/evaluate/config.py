@@ -15,4 +15,6 @@ class EvaluateConfig:
     fscore_threshold: float = 0.02  # mesh F-score threshold, m
     mesh_samples: int = 200000  # points sampled per mesh
     mesh_crop: str = "observed"  # none | bbox | observed (GT surface some ground-truth camera saw)
+    mesh_min_views: int = 3  # observed crop: GT surface seen by at least this many GT cameras (fusion keeps
+    #   a surface only where fuse.weight_threshold = 3 observations agree; 1 = any surface seen once)
     mesh_icp: bool = False  # ICP-align the mesh to GT after the trajectory alignment

@@ -35,7 +35,7 @@ from .config import EvaluateConfig
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 2
+STAGE_VERSION = 3
 
 
 def _num(x):
@@ -154,7 +154,8 @@ def mesh_metrics(cfg: EvaluateConfig, seq, mesh_path: Path, gt_mesh: Path, world
         gt_pts = gt_pts[np.all((gt_pts >= lo) & (gt_pts <= hi), axis=1)]
     elif cfg.mesh_crop == "observed" and gt_mesh_o3d is not None and gt_traj is not None:
         gt_pts = gt_pts[observed_mask(gt_mesh_o3d, gt_pts, gt_traj.world_from_cam, seq.intrinsics,
-                                      tol=max(cfg.fscore_threshold, 0.02))]
+                                      tol=max(cfg.fscore_threshold, 0.02), min_views=cfg.mesh_min_views)]
+        out["min_views"] = cfg.mesh_min_views
     if len(gt_pts) == 0:
         raise StageError(f"{mesh_path}: no ground-truth surface left after crop={cfg.mesh_crop!r}")
     out["gt_kept_fraction"] = round(len(gt_pts) / n_gt, 4)
