@@ -89,13 +89,14 @@ def test_uvle_fast_close_to_full_and_temporal_smoothing():
     fast = get_enhancer(EnhanceConfig(method="uvle")).enhance_f32(f)
     full = get_enhancer(EnhanceConfig(method="uvle-full")).enhance_f32(f)
     assert abs(fast.mean() - full.mean()) < 0.1 * full.mean()
-    sm = get_enhancer(EnhanceConfig(method="uvle", temporal_smoothing=0.9))
+    # the smoothing acts on the maps: test it where the gain limit does not clamp them away
+    sm = get_enhancer(EnhanceConfig(method="uvle", temporal_smoothing=0.9, max_gain=0))
     f2 = np.clip(f.astype(int) * 2, 0, 255).astype(np.uint8)
     sm.enhance_f32(f)
     b = sm.enhance_f32(f2)  # maps pulled towards those of frame 1
     sm.reset()
     c = sm.enhance_f32(f2)  # after reset: no memory, equal to the unsmoothed result
-    assert np.allclose(c, get_enhancer(EnhanceConfig(method="uvle")).enhance_f32(f2), atol=1e-6)
+    assert np.allclose(c, get_enhancer(EnhanceConfig(method="uvle", max_gain=0)).enhance_f32(f2), atol=1e-6)
     assert np.abs(b - c).mean() > 1e-3
 
 

@@ -95,4 +95,4 @@ def test_config_rejects_bad_gain_and_reading():
         get_enhancer(EnhanceConfig(max_gain=0.5))
     with pytest.raises(ConfigError):
         get_enhancer(EnhanceConfig(update="gamma"))
-    assert EnhanceConfig().update == "illumination" and EnhanceConfig().max_gain == 5.0
+    assert EnhanceConfig().update == "illumination" and EnhanceConfig().max_gain == 3.0

@@ -8,7 +8,7 @@ Methods (``EnhanceConfig.method``):
     resulting gain is upsampled bilinearly onto the full-resolution frame (Retinex: the frame is
     divided by a smooth illumination); with ``update: bounded``/``log`` the maps are upsampled and
     the updates run per pixel at full resolution (the paper-literal reading). ``max_gain`` (default
-    5, 0 = off = the paper) limits the output to ``max_gain`` x the input: a documented deviation.
+    3, 0 = off = the paper) limits the output to ``max_gain`` x the input: a documented deviation.
     This is the pipeline default, because full-resolution inference of the net costs ~0.9 s per
     640x480 frame on a 2-core CPU while the fast path runs at > 100 frames/s and tracks at least as
     well (see ``docs/notes/enhance.md``). ``uvle-fast`` is the same path under the name the issue

@@ -25,7 +25,7 @@ class EnhanceConfig:
     update: str = "illumination"
     # UVLE-Net gain limit: output <= max_gain x input (0 = off = the paper). A documented deviation
     # (like CLAHE's clip limit): stops noise-dominated near-black regions being lifted to E = 0.6
-    max_gain: float = 5.0
+    max_gain: float = 3.0
     temporal_smoothing: float = 0.0  # 0..1 exponential smoothing of the maps over frames
     gamma: float = 0.45  # gamma method: exponent
     clahe_clip: float = 2.0  # CLAHE clip limit

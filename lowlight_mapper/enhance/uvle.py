@@ -40,7 +40,7 @@ The image is then enhanced iteratively with the first ``n`` maps (Eq. 2 of the p
     ``L_i = exp(-R_i)``, i.e. ``I_i = clip(I_(i-1) * exp(R_i), 0, 1)``: a pure multiplicative
     Retinex gain per iteration (up to e per step); it can saturate, hence the clip.
 
-Gain limit (``EnhanceConfig.max_gain``, default 5; a DEVIATION from the paper, 0 = off = the
+Gain limit (``EnhanceConfig.max_gain``, default 3; a DEVIATION from the paper, 0 = off = the
 paper): the enhanced frame is at most ``max_gain`` times the input (for ``illumination`` the
 smooth gain is clamped before upsampling; per pixel otherwise). Like CLAHE's clip limit it stops
 the net from lifting near-black, noise-dominated regions (shadowed cupboards, unlit bays) to the
