@@ -21,6 +21,8 @@ ms/frame is the tracker's own time (enhancement excluded), measured on a loaded 
 
 from __future__ import annotations
 
+import os
+
 import logging
 import time
 from dataclasses import replace
@@ -265,8 +267,8 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
     tables = []
     acc = Table("Tracking accuracy (redkitchen; ATE after Sim(3) alignment, SE(3) beside it)", COLUMNS)
     acc.notes.append(f"Seeded methods: median over {seeds} seeds (peers: {peer_seeds or seeds}), spread min-max. Open3D odometry is deterministic "
-                     "(one run). ms/frame: tracker only, enhancement excluded; the 2-core machine was shared with other "
-                     "jobs (load average 12-16) while this ran, so speeds are pessimistic.")
+                     "(one run). ms/frame: tracker only, enhancement excluded; load average at the start: "
+                     f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other jobs inflate the times).")
     speed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
     peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
     o3d_enhancers = peer_enhancers if o3d_enhancers is None else tuple(o3d_enhancers)
@@ -328,7 +330,7 @@ def speed_table(seq, intr: Intrinsics, n: int = 150) -> Table:
     from ..track.klt import make_frontend
 
     frames = load_frames(_Head(seq, n))
-    t = Table("Speed (640x480, 200 corners; the shared 2-core machine was loaded)", ["part", "ms/frame", "frames/s"])
+    t = Table("Speed (640x480, 200 corners)", ["part", "ms/frame", "frames/s"])
     for fe_name in ("klt", "klt-lowq", "orb"):
         fe = make_frontend(TrackConfig(frontend=fe_name))
         t0 = time.perf_counter()
