@@ -20,13 +20,12 @@ median depth of the first points is 1, and it is said so in the log and in the o
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
 from ..geometry import Intrinsics, invert_pose
 from .config import TrackConfig
-from .vo import FrameResult, Keyframe, TrackerBase, reprojection_errors, seed_rng, shuffled, solve_pnp
+from .vo import FrameResult, Keyframe, TrackerBase, reprojection_errors, shuffled, solve_pnp
 
 log = logging.getLogger(__name__)
 
@@ -198,16 +197,8 @@ class MonoTracker(TrackerBase):
     # ---- per frame ---------------------------------------------------------------------------
     def process(self, index: int, timestamp: float, grey: np.ndarray, depth_m=None) -> FrameResult:
         cfg = self.cfg
-        t0 = time.perf_counter()
-        seed_rng(cfg.seed * 1000003 + index)
-        tr = self.fe.track(grey)
+        tr, done = self.begin_frame(index, timestamp, grey)
         ids, uv = tr.ids, tr.uv
-
-        def done(status, pose, keyframe=False, inliers=0, parallax=0.0, source=""):
-            r = FrameResult(index, timestamp, status, self.segment, keyframe, len(self.fe.ids), tr.n_tracked, inliers,
-                            parallax, (time.perf_counter() - t0) * 1000.0, pose, source)
-            self.results.append(r)
-            return r
 
         if not self.initialised:
             if self.ref is None or self.lost_count > cfg.lost_frames_new_segment:

@@ -20,13 +20,12 @@ share of its tracks still alive drops below ``keyframe_min_tracked`` or fewer th
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
 from ..geometry import Intrinsics, invert_pose
 from .config import TrackConfig
-from .vo import FrameResult, Keyframe, TrackerBase, motion_too_large, seed_rng, solve_pnp
+from .vo import FrameResult, Keyframe, TrackerBase, motion_too_large, solve_pnp
 
 log = logging.getLogger(__name__)
 
@@ -288,16 +287,8 @@ class RGBDTracker(TrackerBase):
     # ---- per frame ---------------------------------------------------------------------------
     def process(self, index: int, timestamp: float, grey: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
         cfg = self.cfg
-        t0 = time.perf_counter()
-        seed_rng(cfg.seed * 1000003 + index)
-        tr = self.fe.track(grey)
+        tr, done = self.begin_frame(index, timestamp, grey)
         ids, uv = tr.ids, tr.uv
-
-        def done(status, pose, keyframe=False, inliers=0, parallax=0.0, source=""):
-            r = FrameResult(index, timestamp, status, self.segment, keyframe, len(self.fe.ids), tr.n_tracked, inliers,
-                            parallax, (time.perf_counter() - t0) * 1000.0, pose, source)
-            self.results.append(r)
-            return r
 
         def start_segment():
             start = np.eye(4) if self.last_pose is None else self.last_pose

@@ -186,6 +186,23 @@ class TrackerBase:
         self._last_obs_uv = np.zeros((0, 2))
 
     # ---- helpers -----------------------------------------------------------------------------
+    def begin_frame(self, index: int, timestamp: float, grey: np.ndarray):
+        """Seed RANSAC for this frame, run the front end; return its tracks and ``done(...)``,
+        which records the frame's :class:`FrameResult` (with the time since this call)."""
+        import time
+
+        t0 = time.perf_counter()
+        seed_rng(self.cfg.seed * 1000003 + index)
+        tr = self.fe.track(grey)
+
+        def done(status, pose, keyframe=False, inliers=0, parallax=0.0, source=""):
+            r = FrameResult(index, timestamp, status, self.segment, keyframe, len(self.fe.ids), tr.n_tracked, inliers,
+                            parallax, (time.perf_counter() - t0) * 1000.0, pose, source)
+            self.results.append(r)
+            return r
+
+        return tr, done
+
     def predicted_pose(self) -> np.ndarray | None:
         if self.last_pose is None:
             return None
