@@ -439,6 +439,10 @@ def run_pipeline(
     plan: list[dict] = []
     with run.lock():
         if not dry_run:
+            passive_openmp()
+        if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
+            warm_imports()
+        if not dry_run:
             atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
         digests = recording_digest(recording)
         from . import __version__
@@ -513,6 +517,71 @@ def run_pipeline(
     return summary
 
 
+def passive_openmp() -> None:
+    """``OMP_WAIT_POLICY=PASSIVE`` unless the user set a policy: idle OpenMP threads sleep instead of spinning.
+
+    torch and Open3D (both GNU OpenMP) otherwise spin their idle threads for a while after every
+    parallel region; on 2 cores shared with the pipeline's reader threads (or other users) that
+    spinning burns the CPU the other threads need: the enhance stage took 2.5x the CPU time and
+    wall time with the default policy under load (docs/notes/pipeline.md). Only effective before
+    the OpenMP runtime is loaded, i.e. before torch / Open3D are imported.
+    """
+    if "OMP_WAIT_POLICY" not in os.environ:
+        import sys
+
+        if "torch" in sys.modules or "open3d" in sys.modules:
+            log.debug("OMP_WAIT_POLICY not set: OpenMP is already loaded")
+            return
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
+#: what the later stages import, in the order they need it (enhance: torch; track: cv2, matplotlib
+#: for stats.png; refine: pycolmap, scipy; fuse: open3d; export: trimesh)
+WARM_MODULES = ("torch", "cv2", "scipy.sparse.csgraph", "scipy.optimize", "pycolmap", "open3d", "matplotlib.pyplot",
+                "trimesh")
+_warmed = False
+WARM_STATS: dict = {}  # cpu_s: CPU time of the warm-import thread (it shows in the CPU time of the stage it overlapped)
+
+
+def warm_imports(modules: Iterable[str] = WARM_MODULES) -> None:
+    """Import the heavy libraries of the later stages in a background thread (once per process).
+
+    Loading torch, Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
+    when each is imported by the stage that first needs it; most of it is reading and relocating
+    shared libraries, which overlaps with the enhance stage's work. A module a stage imports while
+    the thread is still on it is simply waited for (Python's per-module import lock). Off with
+    ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
+    """
+    global _warmed
+    if _warmed:
+        return
+    _warmed = True
+    import sys
+    import threading
+
+    def work():
+        import importlib as il
+
+        t0 = time.thread_time()
+
+        if "matplotlib" not in sys.modules:
+            try:
+                import matplotlib
+
+                matplotlib.use("Agg")  # what the stages use; set before pyplot is imported
+            except Exception:  # noqa: BLE001 - optional
+                pass
+        for m in modules:
+            try:
+                il.import_module(m)
+            except Exception as e:  # noqa: BLE001 - a stage that needs it reports the failure itself
+                log.debug("warm import of %s failed: %s", m, e)
+        WARM_STATS["cpu_s"] = round(time.thread_time() - t0, 3)
+        log.debug("warm imports done: %.2f s of CPU (charged to the stage that was running)", WARM_STATS["cpu_s"])
+
+    threading.Thread(target=work, name="warm-imports", daemon=True).start()
+
+
 def _cached_result(run: RunDir, name: str) -> StageResult:
     d = run.stage_dir(name)
     info = json.loads((d / ".stage.json").read_text())
@@ -526,6 +595,29 @@ def _read_json(p: Path) -> dict:
         return {}
 
 
+#: the stages of the real-time target (issue 9): reading to mesh, without export and evaluation
+MAPPING_STAGES = ("10_enhance", "20_track", "30_refine", "40_fuse")
+
+
+def realtime_summary(stages: dict, info: dict) -> dict | None:
+    """Mapping time (:data:`MAPPING_STAGES`, as they ran) against the recording's length.
+
+    ``realtime_factor`` = mapping seconds / recording seconds (``frames / rate``): below 1 is faster
+    than real time. None when the recording's rate is unknown or a mapping stage did not run now.
+    """
+    ran = [n for n in MAPPING_STAGES if n in stages and stages[n].get("status") == "ran"]
+    frames, rate = info.get("frames"), info.get("rate_hz")
+    if not ran or not frames or not rate:
+        return None
+    secs = sum(stages[n]["seconds"] for n in ran)
+    cpu = sum(stages[n].get("cpu_seconds", 0.0) for n in ran)
+    rec_s = frames / rate
+    return {"stages": ran, "complete": len(ran) == sum(1 for n in MAPPING_STAGES if n in stages),
+            "seconds": round(secs, 3), "cpu_seconds": round(cpu, 3), "recording_seconds": round(rec_s, 3),
+            "realtime_factor": round(secs / rec_s, 3), "ms_per_frame": round(1000.0 * secs / frames, 2),
+            "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
+
+
 def build_summary(root: Path, results: dict[str, StageResult], not_applicable: dict[str, str],
                   published: dict[str, str | None], seconds: float) -> dict:
     """The numbers of a run (``report.json``): recording, stages with timings, metrics, outputs."""
@@ -536,11 +628,13 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
         stages[name] = {
             "status": "cached" if res.skipped else "ran",
             "seconds": float(stage_json.get("seconds", res.seconds)),  # the time the stage took when it ran
+            "cpu_seconds": float(stage_json.get("cpu_seconds", res.cpu_seconds)),
             "key": res.key,
             "outputs": res.outputs,
         }
     for name, why in not_applicable.items():
         stages[name] = {"status": "not applicable", "reason": why}
+    info = _read_json(root / "00_read" / "info.json")
     metrics = _read_json(root / "60_evaluate" / "metrics.json") if "60_evaluate" in results else {}
     files = {}
     for name, rel in published.items():
@@ -556,8 +650,10 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
         "run_dir": str(root.resolve()),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "wall_seconds": round(seconds, 3),
-        "info": _read_json(root / "00_read" / "info.json"),
+        "info": info,
         "stages": stages,
+        "realtime": realtime_summary(stages, info),
+        "warm_imports_cpu_s": WARM_STATS.get("cpu_s"),
         "metrics": metrics,
         "files": files,
     }

@@ -100,6 +100,7 @@ class StageResult:
     skipped: bool
     seconds: float
     outputs: dict
+    cpu_seconds: float = 0.0  # CPU time of the process while the stage ran (all threads)
 
 
 class RunDir:
@@ -249,6 +250,7 @@ class RunDir:
         tmp.mkdir(parents=True)
         log.info("stage %s: running (key %s)", name, key)
         t0 = time.perf_counter()
+        c0 = time.process_time()  # CPU time of every thread of this process (honest under a shared machine's load)
         started = time.strftime("%Y-%m-%dT%H:%M:%S")
         self._update_manifest(name, {"key": key, "version": str(version), "status": "running", "started": started})
         try:
@@ -259,8 +261,10 @@ class RunDir:
                                          "error": f"{type(e).__name__}: {e}"[:500]})
             raise
         seconds = time.perf_counter() - t0
+        cpu_seconds = time.process_time() - c0
         info = {"stage": name, "key": key, "version": str(version), "inputs": inputs, "config": config,
-                "seconds": round(seconds, 3), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "outputs": outputs}
+                "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3),
+                "load_avg_1min": _load_avg(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "outputs": outputs}
         (tmp / STAGE_FILE).write_text(json.dumps(info, indent=2, default=_json_default))
         # swap into place: old folder aside, new folder in, old folder removed
         trash = None
@@ -273,9 +277,17 @@ class RunDir:
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
         self._update_manifest(name, {"key": key, "version": str(version), "status": "done", "started": started,
-                                     "seconds": round(seconds, 3)})
-        log.info("stage %s: done in %.1f s", name, seconds)
-        return StageResult(name, final, key, False, seconds, outputs)
+                                     "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3)})
+        log.info("stage %s: done in %.1f s (CPU %.1f s)", name, seconds, cpu_seconds)
+        return StageResult(name, final, key, False, seconds, outputs, cpu_seconds)
+
+
+def _load_avg() -> float | None:
+    """1-minute load average (how busy the machine was: timings on a shared machine need it)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def _flat(d: Any, prefix: str = "") -> list[tuple[str, Any]]:

@@ -77,6 +77,16 @@ def test_suite_on_tiny_site(tiny_site, tmp_path):
 
     md = t.markdown()
     assert "| ours (none) |" in md and "error: " in md
+    speed = {r[1]: dict(zip(tables[1].columns, r)) for r in tables[1].rows}
+    assert set(speed) == {"ours (none)"}  # ours only, the failed run left out
+    sp = speed["ours (none)"]
+    assert sp["e2e s"] == pytest.approx(ours["e2e ms/f"] * 34 / 1000.0, rel=1e-6)
+    assert sp["real-time factor"] == pytest.approx(ours["e2e / duration"], rel=1e-6)
+    for col in ("enhance CPU ms/f", "track CPU ms/f", "refine CPU ms/f", "fuse CPU ms/f"):
+        assert sp[col] is not None and sp[col] > 0, col
+    assert sp["e2e CPU s"] == pytest.approx(sum(sp[c] for c in ("enhance CPU ms/f", "track CPU ms/f",
+                                                                "refine CPU ms/f", "fuse CPU ms/f")) * 34 / 1000, rel=1e-6)
+    assert sp["load avg"] is not None and sp["load avg"] >= 0
     targets = bp.targets_table(records, [])
     assert targets.columns[-1] == "met"
 

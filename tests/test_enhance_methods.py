@@ -142,7 +142,7 @@ def test_enhance_stage_writes_framestore_and_csv(tmp_path):
     assert res["frames"] == 4 and res["enhanced_mean"] > 2 * res["raw_mean"]
     fs = FrameStore(tmp_path / "frames")
     assert sorted(fs.index) == [0, 1, 2, 3]
-    assert fs.grey(2).shape == (48, 64) and fs.color(2).shape == (48, 64, 3)
+    assert fs.grey(2).shape == (48, 64) and fs.color(2, list(_FakeSeq(4))[2].color_u8).shape == (48, 64, 3)
     rows = list(csv.DictReader(open(tmp_path / "brightness.csv")))
     assert [r.keys() for r in rows][0] == {"index", "timestamp", "raw_mean", "enhanced_mean", "ms"}
     assert len(rows) == 4 and float(rows[1]["enhanced_mean"]) > float(rows[1]["raw_mean"])

@@ -103,7 +103,7 @@ def test_stats_and_files(fused):
     for k in ("frames_integrated", "blocks", "voxels", "triangles", "integrate_ms_per_frame", "peak_rss_mib"):
         assert k in st
     assert st["frames_integrated"] == N_FRAMES
-    assert st["voxels"] == st["blocks"] * 16 ** 3
+    assert st["voxels"] == st["blocks"] * FuseConfig().block_resolution ** 3
     assert st["points"] > 10000
     assert (out / "pointcloud.ply").is_file()
     assert not list(out.glob(".*tmp*"))  # no half-written files left

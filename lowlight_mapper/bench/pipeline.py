@@ -285,7 +285,11 @@ def _ours(spec: dict) -> dict:
         s = sec(name)
         res[f"{key}_s"] = s
         res[f"{key}_ms"] = None if s is None else 1000.0 * s / max(n, 1)
+        c = st.get(name, {}).get("cpu_seconds")
+        res[f"{key}_cpu_ms"] = None if s is None or c is None else 1000.0 * float(c) / max(n, 1)
     res["e2e_s"] = sum(res[f"{k}_s"] or 0.0 for k in ("enhance", "track", "refine", "fuse"))
+    res["e2e_cpu_s"] = sum(1e-3 * n * (res[f"{k}_cpu_ms"] or 0.0) for k in ("enhance", "track", "refine", "fuse"))
+    res["load_avg"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     res["cached"] = [k for k, v in st.items() if v.get("status") == "cached"]
     tr = st.get("20_track", {}).get("outputs", {})
     res["segments"] = tr.get("segments")
@@ -510,7 +514,8 @@ def aggregate(rec: dict) -> dict:
     a = [r.get("ate_sim3_m") for r in runs]
     finite = [x for x in a if x is not None and math.isfinite(x)]
     out = {k: first.get(k) for k in ("frames", "enhance_ms", "track_ms", "refine_ms", "fuse_ms", "e2e_s", "wall_s",
-                                     "peak_rss_mib", "fuse_blocks")}
+                                     "peak_rss_mib", "fuse_blocks", "enhance_cpu_ms", "track_cpu_ms",
+                                     "refine_cpu_ms", "fuse_cpu_ms", "e2e_cpu_s", "load_avg")}
     out.update(runs=len(runs), ate_sim3_m=_median(a), ate_min_m=min(finite) if finite else None,
                ate_max_m=max(finite) if finite else None, ate_se3_m=_median([r.get("ate_se3_m") for r in runs]),
                rpe_1s_m=_median([r.get("rpe_1s_m") for r in runs]),
@@ -544,6 +549,34 @@ def main_table(records: list[dict], title: str) -> Table:
               g["e2e_ms"], g["rt_ratio"], g["wall_s"], g["peak_rss_mib"], g["fscore"])
         if g.get("error"):
             t.notes.append(f"{rec['sequence']} / {rec['system']}: a later seed failed: {g['error']}")
+    return t
+
+
+SPEED_COLUMNS = ["sequence", "system", "frames", "recording s", "enhance ms/f", "track ms/f", "refine ms/f",
+                 "fuse ms/f", "e2e s", "real-time factor", "enhance CPU ms/f", "track CPU ms/f", "refine CPU ms/f",
+                 "fuse CPU ms/f", "e2e CPU s", "load avg"]
+
+
+def speed_table(records: list[dict]) -> Table:
+    """Our runs only: wall and CPU time per frame by stage, the real-time factor and the machine's load.
+
+    CPU time (all threads of the run's process) is what a loaded, shared machine distorts least;
+    the wall times are upper bounds there.
+    """
+    t = Table("Speed of the pipeline by stage (ours)", list(SPEED_COLUMNS))
+    for rec in records:
+        if not rec["system"].startswith("ours"):
+            continue
+        g = rec.get("aggregate") or aggregate(rec)
+        if "frames" not in g:
+            continue
+        t.add(rec["sequence"], rec["system"], g["frames"], rec["duration_s"], g["enhance_ms"], g["track_ms"],
+              g["refine_ms"], g["fuse_ms"], g["e2e_s"], g["rt_ratio"], g.get("enhance_cpu_ms"), g.get("track_cpu_ms"),
+              g.get("refine_cpu_ms"), g.get("fuse_cpu_ms"), g.get("e2e_cpu_s"), g.get("load_avg"))
+    t.notes.append("ms/f: stage seconds (.stage.json) over all frames of the recording; CPU: the process's CPU time "
+                   "while the stage ran (every thread); real-time factor = e2e s / recording s (< 1: faster than real "
+                   "time); load avg: 1-minute load average when the run ended (2 cores: above 2 the wall times are "
+                   "inflated by other work).")
     return t
 
 
@@ -680,7 +713,7 @@ def bench_tables(seqs: list[SeqSpec], systems: list[SystemSpec], work: Path, see
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     main.notes.append(f"Load average at the end: {load:.1f} on {os.cpu_count()} cores (times on a shared machine are "
                       f"upper bounds).")
-    return [main], records
+    return [main, speed_table(records)], records
 
 
 def memory_check_table(work: Path, data: Path | None, synthetic: bool = True, timeout_s: float = 3600.0
@@ -727,6 +760,138 @@ def run(args) -> list[Table]:
                      lit=True, use_euroc=True, seeds=seeds, memory_check=True, memory_synthetic=True)
 
 
+def speed_parts(recording: str | Path, run_dir: str | Path, frames: int = 60, recipe: str = "synthetic_site") -> Table:
+    """CPU milliseconds per frame of the per-frame operations the speed work of issue 9 replaced, old beside new.
+
+    ``run_dir``: a finished run of ``recording`` (its 10_enhance/frames and 30_refine/trajectory.tum).
+    Every figure is the process's CPU time over ``frames`` frames, single-threaded (set
+    ``OMP_NUM_THREADS=1``), so that a loaded machine distorts it least.
+    """
+    import cv2
+
+    from ..config import load_recipe
+    from ..enhance.api import get_enhancer
+    from ..fuse.clean import triangle_components
+    from ..fuse.tsdf import TSDFVolume, filter_depth, filter_depth_u16
+    from ..geometry import Trajectory
+    from ..fuse.stage import match_poses
+    from ..io.framestore import FrameStore
+    from ..io.open import open_sequence
+
+    rec = load_recipe(recipe)
+    seq = open_sequence(recording, rec)
+    run_dir = Path(run_dir)
+    n = min(frames, len(seq))
+    t = Table(f"CPU ms per frame of the replaced operations ({n} frames of {Path(recording).name})",
+              ["operation", "before", "ms/f before", "now", "ms/f now"])
+
+    def cpu(fn, count=n):
+        c0 = time.process_time()
+        fn()
+        return 1000.0 * (time.process_time() - c0) / max(count, 1)
+
+    def drain(it):
+        for _ in it:
+            pass
+
+    if hasattr(seq, "_iter_playback"):
+        def playback():
+            for f in seq._iter_playback():
+                if f.index >= n - 1:
+                    break
+        t.add("read colour + depth", "pyrealsense2 playback", cpu(playback), "rosbags, one pass",
+              cpu(lambda: drain(seq.iter_frames(range(n)))))
+        t.add("read for track (depth)", "playback (all streams)", t.rows[-1][2], "depth only",
+              cpu(lambda: drain(seq.iter_frames(range(n), color=False))))
+    fr = [seq[i] for i in range(n)]
+    enh = get_enhancer(rec.enhance)
+    outs = []
+    for b in range(0, n, 8):
+        outs += enh.enhance_batch([f.grey_u8 for f in fr[b:b + 8]], [f.color_u8 for f in fr[b:b + 8]])
+    t.add("enhance (uvle fast path)", "grey + colour output", cpu(lambda: [enh.enhance_batch(
+        [f.grey_u8 for f in fr[b:b + 8]], [f.color_u8 for f in fr[b:b + 8]]) for b in range(0, n, 8)]),
+          "grey only", cpu(lambda: [enh.enhance_grey_batch([f.grey_u8 for f in fr[b:b + 8]]) for b in range(0, n, 8)]))
+    import dataclasses
+
+    bf = get_enhancer(dataclasses.replace(rec.enhance, precision="bf16"))
+    if bf.bf16:
+        t.add("enhance network + gain", "fp32", t.rows[-1][4], "precision bf16 (opt-in)",
+              cpu(lambda: [bf.enhance_grey_batch([f.grey_u8 for f in fr[b:b + 8]]) for b in range(0, n, 8)]))
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+
+        def v1_write():
+            for f, (g, c) in zip(fr, outs):
+                cv2.imwrite(str(tmp / f"{f.index:06d}.grey.png"), g, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                cv2.imwrite(str(tmp / f"{f.index:06d}.color.jpg"), cv2.cvtColor(c, cv2.COLOR_RGB2BGR),
+                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+
+        def v2_write():
+            with FrameStore(tmp / "v2", color="derived") as fs:
+                for f, (g, _c) in zip(fr, outs):
+                    fs.write(f.index, f.timestamp, g)
+
+        t.add("write enhanced frame", "PNG-1 grey + JPEG-95 colour", cpu(v1_write), "raw grey, colour derived",
+              cpu(v2_write))
+        fs = FrameStore(tmp / "v2")
+        t.add("read grey (track, refine)", "PNG decode",
+              cpu(lambda: [cv2.imread(str(tmp / f"{f.index:06d}.grey.png"), cv2.IMREAD_GRAYSCALE) for f in fr]),
+              "memory map", cpu(lambda: [fs.grey(f.index) for f in fr]))
+        t.add("enhanced colour (fuse)", "JPEG decode",
+              cpu(lambda: [cv2.imread(str(tmp / f"{f.index:06d}.color.jpg")) for f in fr]), "derived on read",
+              cpu(lambda: [fs.color(f.index, f.color_u8, f.grey_u8) for f in fr]))
+    d16 = [f for f in seq.iter_frames(range(n), depth_as_u16=True)]
+    t.add("depth filter (fuse)", "float metres", cpu(lambda: [filter_depth(f.meta["depth_u16"].astype(np.float32) *
+                                                                          np.float32(f.meta["depth_scale"]), 0.15, 4.0,
+                                                                          0.1) for f in d16]),
+          "uint16 units", cpu(lambda: [filter_depth_u16(f.meta["depth_u16"], f.meta["depth_scale"], 0.15, 4.0, 0.1)
+                                       for f in d16]))
+    traj_file = run_dir / "30_refine" / "trajectory.tum"
+    if traj_file.is_file():
+        idx, poses = match_poses(seq.timestamps, Trajectory.read_tum(traj_file), 0.005)
+        pose = {int(i): p for i, p in zip(idx, poses)}
+        use = [f for f in d16 if f.index in pose]
+        K = seq.intrinsics.K
+
+        def integ(res, u16):
+            vol = TSDFVolume(0.02, 4.0, 0.15, 4.0, res, 2000 * (16 // res) ** 3, 0.1, True, "cpu")
+            for f in use:
+                d = f.meta["depth_u16"]
+                if u16:
+                    vol.integrate(d, K, pose[f.index], f.color_u8, depth_scale=f.meta["depth_scale"])
+                else:
+                    vol.integrate(d.astype(np.float32) * np.float32(f.meta["depth_scale"]), K, pose[f.index], f.color_u8)
+            integ.vol = vol
+
+        before = cpu(lambda: integ(16, False), len(use))
+        now = cpu(lambda: integ(8, True), len(use))
+        t.add("TSDF integrate (with colour)", "16^3 blocks, float depth + colour", before,
+              "8^3 blocks, uint16 depth + uint8 colour", now)
+        mesh = integ.vol.extract_mesh(3.0)
+        F = np.asarray(mesh.triangles)
+        t.add("mesh pieces (cleaning), per mesh", "Open3D cluster_connected_triangles",
+              cpu(lambda: mesh.cluster_connected_triangles(), 1), "scipy connected_components",
+              cpu(lambda: triangle_components(F, len(mesh.vertices)), 1))
+        t.add("point cloud, per mesh", "VoxelBlockGrid.extract_point_cloud", cpu(lambda: integ.vol.extract_point_cloud(3.0), 1),
+              "mesh vertices", 0.0)
+    seq.close()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    t.notes.append(f"CPU time of this process (OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}); "
+                   f"load average {load:.1f} on {os.cpu_count()} cores. 'per mesh' rows: seconds x 1000 for one mesh "
+                   f"of the first {n} frames.")
+    return t
+
+
 if __name__ == "__main__":  # the child process of run_system: one JSON line on stdout
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    if len(sys.argv) > 1 and sys.argv[1] == "--parts":  # python -m lowlight_mapper.bench.pipeline --parts BAG RUN [N]
+        from .common import write_tables
+
+        tab = speed_parts(sys.argv[2], sys.argv[3], int(sys.argv[4]) if len(sys.argv) > 4 else 60)
+        print(tab.markdown())
+        if len(sys.argv) > 5:
+            write_tables([tab], sys.argv[5], "speed_parts", " ".join(["python -m lowlight_mapper.bench.pipeline"] + sys.argv[1:]))
+        sys.exit(0)
     print(json.dumps(child_main(json.loads(sys.argv[1])), default=float))

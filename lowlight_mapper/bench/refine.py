@@ -11,6 +11,11 @@ Sequences:
 * ``redkitchen dark``: the same frames darkened by the project's low-light camera model
   (:mod:`lowlight_mapper.synth.darken`, level ``dark``), enhanced (recipe's enhancer) and tracked;
   COLMAP on the dark frames as a camera would give them.
+* ``redkitchen dim-to-dark``: the same with the ``dim-to-dark`` exposure schedule (a lit area into
+  a dark one, as ``lowlight-mapper darken --schedule dim-to-dark``).
+
+Our refine rows name the safeguard's decision (``accepted``; ``loops_rejected``; ``vo_kept``:
+the refinement fitted held-out tracks worse than the VO, so the VO poses were kept).
 
 Per row: frames, share of frames (COLMAP: mapped images) with a pose, ATE after Sim(3) and SE(3)
 alignment (cm), the Sim(3) scale, seconds per frame and in total. Times are wall-clock on this
@@ -31,7 +36,8 @@ from .common import Table
 
 log = logging.getLogger(__name__)
 
-COLUMNS = ["sequence", "method", "frames", "with pose %", "ATE sim3 cm", "ATE se3 cm", "scale", "s/frame", "total s"]
+COLUMNS = ["sequence", "method", "frames", "with pose %", "ATE sim3 cm", "ATE se3 cm", "scale", "RPE 20 cm", "s/frame",
+           "total s"]
 
 
 def _ate(est: Trajectory, gt: Trajectory):
@@ -39,7 +45,32 @@ def _ate(est: Trajectory, gt: Trajectory):
 
     a = ate(est, gt, align="sim3", max_dt=0.005)
     b = ate(est, gt, align="se3", max_dt=0.005)
-    return 100 * a.rmse, 100 * b.rmse, a.scale, a.n_matched
+    return 100 * a.rmse, 100 * b.rmse, a.scale, a.n_matched, _rpe_cm(est, gt, a.scale)
+
+
+def _rpe_cm(est: Trajectory, gt: Trajectory, scale: float, step: int = 20) -> float | None:
+    """RMS translation error of the motion over ``step`` poses (cm, est scaled by the Sim(3) scale)."""
+    from ..geometry import invert_pose
+
+    common, ia, ib = np.intersect1d(np.round(est.timestamps, 3), np.round(gt.timestamps, 3), return_indices=True)
+    if len(common) <= step:
+        return None
+    A, B = est.world_from_cam[ia], gt.world_from_cam[ib]
+    ra = np.einsum("nij,njk->nik", invert_pose(A[:-step]), A[step:])
+    rb = np.einsum("nij,njk->nik", invert_pose(B[:-step]), B[step:])
+    e = scale * ra[:, :3, 3] - rb[:, :3, 3]
+    return float(100 * np.sqrt((e ** 2).sum(1).mean()))
+
+
+def _decision(refine_dir: Path) -> str:
+    import json
+
+    try:
+        st = json.loads((refine_dir / "stats.json").read_text())
+    except (OSError, ValueError):
+        return ""
+    g = st.get("safeguard", {}).get("decision")
+    return f" [{g}]" if g else ""
 
 
 def colmap_peer(frames: list[tuple[int, float, np.ndarray]], intr, work: Path, step: int = 3) -> tuple[Trajectory, dict]:
@@ -111,7 +142,7 @@ def _ours(seq, recipe, frames, work: Path) -> tuple[Trajectory, Trajectory, dict
     refine_stage(recipe.refine, seq, loop_frames, track_dir, refine_dir)
     t3 = time.perf_counter()
     return (Trajectory.read_tum(track_dir / "trajectory.tum"), Trajectory.read_tum(refine_dir / "trajectory.tum"),
-            {"track_s": t1 - t0, "refine_s": t3 - t2})
+            {"track_s": t1 - t0, "refine_s": t3 - t2, "decision": _decision(refine_dir)})
 
 
 def _room(table: Table, work: Path, quick: bool) -> None:
@@ -128,19 +159,40 @@ def _room(table: Table, work: Path, quick: bool) -> None:
     dt = time.perf_counter() - t
     gt = syn.groundtruth
     a = _ate(syn.data.trajectory, gt)
-    table.add("room-loop (synthetic)", "VO with drift (synthetic)", n, 100.0, a[0], a[1], a[2], None, None)
+    table.add("room-loop (synthetic)", "VO with drift (synthetic)", n, 100.0, a[0], a[1], a[2], a[4], None, None)
     r = _ate(Trajectory.read_tum(work / "room" / "30_refine" / "trajectory.tum"), gt)
-    table.add("room-loop (synthetic)", "ours: refine", n, 100.0, r[0], r[1], r[2], dt / n, dt)
+    table.add("room-loop (synthetic)", "ours: refine" + _decision(work / "room" / "30_refine"), n, 100.0, r[0], r[1],
+              r[2], r[4], dt / n, dt)
     fs = FrameStore(work / "room" / "frames")
     frames = [(f, fs.index[f], fs.grey(f)) for f in sorted(fs.index)]
     traj, info = colmap_peer(frames, syn.data.intrinsics, work / "room" / "colmap", step=1)
     if len(traj) >= 3:
         c = _ate(traj, gt)
         table.add("room-loop (synthetic)", "COLMAP (keyframes)", len(frames), 100 * info["registered"] / info["images"],
-                  c[0], c[1], c[2], info["seconds"] / len(frames), info["seconds"])
+                  c[0], c[1], c[2], None, info["seconds"] / len(frames), info["seconds"])
 
 
-def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool) -> None:
+def _speed(table: Table, work: Path) -> None:
+    """Issue 6's size target: 300 keyframes x 200 tracks (synthetic, no loops), default settings, one thread."""
+    from ..refine.config import RefineConfig
+    from ..refine.stage import refine_stage
+    from ..refine.synthetic import make_synthetic_track
+
+    syn = make_synthetic_track(n_frames=900, kf_every=3, laps=0.9, mode="rgbd", seed=9, n_points=15000)
+    track = syn.write(work / "speed" / "20_track")
+    t, c = time.perf_counter(), time.process_time()
+    refine_stage(RefineConfig(loop_closure=False), None, None, track, work / "speed" / "30_refine")
+    dt, dc = time.perf_counter() - t, time.process_time() - c
+    gt = syn.groundtruth
+    a = _ate(syn.data.trajectory, gt)
+    r = _ate(Trajectory.read_tum(work / "speed" / "30_refine" / "trajectory.tum"), gt)
+    label = "300 kf x 200 tracks (synthetic)"
+    table.add(label, "VO with drift (synthetic)", len(gt), 100.0, a[0], a[1], a[2], a[4], None, None)
+    table.add(label, f"ours: refine, no loops ({dc:.1f} s CPU)" + _decision(work / "speed" / "30_refine"), len(gt),
+              100.0, r[0], r[1], r[2], r[4], dt / len(gt), dt)
+
+
+def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, schedule: str | None = None) -> None:
     from ..config import load_recipe
     from ..io.framestore import FrameStore
     from ..io.open import open_sequence
@@ -148,39 +200,43 @@ def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool) -> N
     n = 150 if quick else 500
     recipe = load_recipe("sevenscenes", [f"reader.stop={n}"])
     seq = open_sequence(data / "redkitchen_0000_0499", recipe)
-    name = "redkitchen " + ("dark" if dark else "lit")
+    tag = ("dark" if schedule is None else schedule) if dark else "lit"
+    name = "redkitchen " + tag
+    sub = work / ("kitchen_" + tag.replace("-", "_"))
     frames = None
     if dark:
         from ..synth.darken import darken_sequence, params_for_level
 
-        dpath = work / "kitchen_dark_rec"
+        dpath = work / (sub.name + "_rec")
         if not dpath.exists():
-            darken_sequence(seq, dpath, params_for_level("dark"))
+            from dataclasses import replace
+
+            params = params_for_level("dark")
+            darken_sequence(seq, dpath, params if schedule is None else replace(params, schedule=schedule))
         seq = open_sequence(dpath, recipe)
         from ..enhance.stage import enhance_stage
 
         t = time.perf_counter()
-        enhance_stage(recipe.enhance, seq, work / "kitchen_dark" / "10_enhance")
+        enhance_stage(recipe.enhance, seq, sub / "10_enhance")
         enh_s = time.perf_counter() - t
-        frames = FrameStore(work / "kitchen_dark" / "10_enhance" / "frames")
+        frames = FrameStore(sub / "10_enhance" / "frames")
     gt = seq.groundtruth
-    sub = work / ("kitchen_dark" if dark else "kitchen_lit")
     vo, ref, tm = _ours(seq, recipe, frames, sub)
     nf = len(seq)
     a = _ate(vo, gt)
-    table.add(name, "ours: KLT VO" + (" (enhanced)" if dark else ""), nf, 100 * a[3] / nf, a[0], a[1], a[2],
+    table.add(name, "ours: KLT VO" + (" (enhanced)" if dark else ""), nf, 100 * a[3] / nf, a[0], a[1], a[2], a[4],
               tm["track_s"] / nf, tm["track_s"])
     r = _ate(ref, gt)
     tot = tm["track_s"] + tm["refine_s"] + (enh_s if dark else 0.0)
-    table.add(name, "ours: " + ("enhance + " if dark else "") + "VO + refine", nf, 100 * r[3] / nf, r[0], r[1], r[2],
-              tot / nf, tot)
+    table.add(name, "ours: " + ("enhance + " if dark else "") + "VO + refine" + tm["decision"], nf, 100 * r[3] / nf,
+              r[0], r[1], r[2], r[4], tot / nf, tot)
     grey = [(fr.index, fr.timestamp, fr.grey_u8) for fr in seq]
     traj, info = colmap_peer(grey, seq.intrinsics, sub / "colmap", step=3)
     if len(traj) >= 3:
         c = _ate(traj, gt)
-        c_ate = (c[0], c[1], c[2])
+        c_ate = (c[0], c[1], c[2], None)  # COLMAP's poses are every 3rd frame: no 20-frame RPE beside ours
     else:
-        c_ate = (None, None, None)
+        c_ate = (None, None, None, None)
     table.add(name, "COLMAP (every 3rd frame" + (", dark" if dark else "") + ")", info["images"],
               100 * info["registered"] / max(info["images"], 1), *c_ate, info["seconds"] / max(info["images"], 1),
               info["seconds"])
@@ -195,6 +251,8 @@ def run(args) -> list[Table]:
     work.mkdir(parents=True, exist_ok=True)
     table = Table("Refinement vs COLMAP: trajectory accuracy and time", COLUMNS)
     _room(table, work, quick)
+    if not quick:
+        _speed(table, work)
     data = shared_data_dir(getattr(args, "data", None))
     if data is not None and (data / "redkitchen_0000_0499").is_dir():
         _kitchen(table, data, work, quick, dark=False)
@@ -203,11 +261,14 @@ def run(args) -> list[Table]:
 
             importlib.import_module("lowlight_mapper.synth.darken")
             _kitchen(table, data, work, quick, dark=True)
+            _kitchen(table, data, work, quick, dark=True, schedule="dim-to-dark")
         except ImportError as e:
             table.notes.append(f"redkitchen dark skipped: {e}")
     else:
         table.notes.append("redkitchen skipped: shared data not found")
     table.notes.append("ATE in cm after Sim(3) / SE(3) alignment to the ground truth; 7-Scenes truth is KinectFusion's "
                        "(a few cm accurate). s/frame: wall time over all frames of the sequence (COLMAP: over the "
-                       "images it was given). Ours includes tracking (and enhancement for dark).")
+                       "images it was given). Ours includes tracking (and enhancement for dark). RPE 20: RMS error "
+                       "of the 20-frame motion (cm, Sim(3) scale applied): local accuracy, which the truth's own "
+                       "errors affect less than ATE. [decision]: the refine safeguard's verdict.")
     return [table]

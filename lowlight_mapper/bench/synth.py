@@ -47,6 +47,60 @@ def _auto_exposed(linear: np.ndarray) -> np.ndarray:
     return img.mean(axis=2).astype(np.uint8)
 
 
+def _cpu(fn):
+    """(result, CPU seconds of this process) of ``fn()``."""
+    c = time.process_time()
+    out = fn()
+    return out, time.process_time() - c
+
+
+def _command_speed(args, frames: int = 300, runs: int = 2) -> Table:
+    """Wall and CPU time of the whole ``lowlight-mapper synth --out X.bag --frames N`` command (a child process)."""
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    out_root = Path(getattr(args, "out", "bench_results"))
+    out_root.mkdir(parents=True, exist_ok=True)
+    cmd_txt = f"lowlight-mapper synth --out X.bag --frames {frames}"
+    tab = Table(f"synth: the whole command `{cmd_txt}` at 640x480 (render + write the bag)",
+                ["run", "wall s", "frames/s (wall)", "CPU s (user + sys)", "CPU ms/frame (incl. set-up)",
+                 "set-up s (wall)", "load average before", "load average after"],
+                notes=[f"{os.cpu_count()} cores. The child process runs the CLI exactly as a user would "
+                       "(`python -c 'from lowlight_mapper.cli import main; main()' synth ...`), writing a 300-frame "
+                       "RealSense bag (~460 MB) with its ground truth to a temporary folder beside --out. Run 1 "
+                       "includes compiling the kernels if the numba cache (lowlight_mapper/synth/__pycache__) is "
+                       "cold. Wall time depends on the machine's load (shown); CPU time much less: on an idle "
+                       "machine the wall time approaches set-up + (CPU - set-up CPU) / cores."])
+    with tempfile.TemporaryDirectory(dir=out_root, prefix=".synth_cmd_") as tmp:
+        bag = Path(tmp) / "site.bag"
+        for run_i in range(1, runs + 1):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            load0 = os.getloadavg()[0]
+            a = time.perf_counter()
+            res = subprocess.run([sys.executable, "-c", "import sys; from lowlight_mapper.cli import main; "
+                                  "sys.exit(main(sys.argv[1:]))", "--quiet", "synth", "--out", str(bag), "--frames",
+                                  str(frames), "--overwrite"], capture_output=True, text=True)
+            wall = time.perf_counter() - a
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if res.returncode != 0:
+                log.warning("bench synth: the synth command failed: %s", res.stderr.strip()[-500:])
+                tab.notes.append(f"run {run_i} failed (exit {res.returncode})")
+                continue
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            setup = float("nan")
+            try:
+                import json
+
+                meta = json.loads(bag.with_name(bag.stem + ".synth.json").read_text())
+                setup = wall - float(meta["seconds"])
+            except (OSError, ValueError, KeyError):
+                pass
+            tab.add(run_i, wall, frames / wall, cpu, 1000 * cpu / frames, setup, load0, os.getloadavg()[0])
+    return tab
+
+
 def run(args) -> list[Table]:
     from ..synth.generate import render_frames
     from ..synth.path import robot_poses
@@ -60,80 +114,57 @@ def run(args) -> list[Table]:
     seeds = [0] if quick else [0, 1, 2]
 
     # ---- speed -------------------------------------------------------------------------------
+    tables.append(_command_speed(args, frames=300, runs=1 if quick else 2))
     t0 = time.perf_counter()
     site = make_site(0)
     t_site = time.perf_counter() - t0
     t0 = time.perf_counter()
     r = Renderer(site, d435_intrinsics(640, 480))
     t_setup = time.perf_counter() - t0
+    ref = Renderer(site, d435_intrinsics(640, 480), backend="numpy", atlas=r.atlas)
     ts, T, speed = robot_poses(site.loop_xy, 300, seed=0)
     idx = np.linspace(0, 299, n_speed).astype(int)
-    r.render(T[0], ts[0])  # warm up
-    parts = {"ray cast (Open3D RaycastingScene)": 0.0, "texture + baked lamps/shadows": 0.0,
-             "optics + sensor noise + response": 0.0, "depth errors (D435 model)": 0.0}
-    import cv2
+    tab = Table("synth: renderer steps, 640x480 (CPU ms per frame, one thread)",
+                ["step", f"compiled ({r.backend})", "numpy reference"],
+                notes=[f"Load average {load:.1f} on {os.cpu_count()} cores at the start (the machine may be shared): "
+                       "CPU time per step (time.process_time) is the steadier figure; wall time grows with the load.",
+                       f"{len(idx)} views along the 300-frame loop, each step timed alone. Visibility: compiled = "
+                       "z-buffer rasteriser, reference = Open3D RaycastingScene (Embree). Shading = per-triangle "
+                       "table, mip-mapped texture, baked light maps. Sensor = Gaussian shot + read noise and sRGB "
+                       "response; depth = D435 error model.",
+                       f"site {t_site:.2f} s, renderer set-up (textures, light-map bake with shadow rays, kernel "
+                       f"load) {t_setup:.2f} s wall; {len(site.triangles)} triangles, {len(site.lamps)} lamps, "
+                       f"{r._lm_n} light-map texels of {100 * r.lightmap_texel_m:.0f} cm."])
+    steps = {name: [0.0, 0.0] for name in ("visibility", "visibility + shading", "optical blur", "sensor + response",
+                                           "depth errors", "render() total")}
+    for col, rr in enumerate((r, ref)):
+        rr.render(T[0], ts[0])  # warm up (kernels loaded, light maps combined)
+        for i in idx:
+            rng = np.random.default_rng([0, 11, int(i)])
+            steps["visibility"][col] += _cpu(lambda: rr.visible(T[i]))[1]
+            (rad, z, _, cosi), c = _cpu(lambda: rr.radiance(T[i], ts[i]))
+            steps["visibility + shading"][col] += c
+            sig = (rad * (np.float32(rr.camera.exposure) * rr._falloff[:, None])).reshape(480, 640, 3)
+            import cv2
 
-    cam = r.camera
-    for i in idx:
-        a = time.perf_counter()
-        r.cast(T[i])
-        b = time.perf_counter()
-        rad, z, hit, cosi = r.radiance(T[i], ts[i])
-        c = time.perf_counter()
-        sig = (rad * (np.float32(cam.exposure) * r._falloff[:, None])).reshape(480, 640, 3)
-        sig = cv2.GaussianBlur(sig, (0, 0), cam.blur_sigma_px)
-        r._expose(sig, np.random.default_rng(int(i)))
-        d = time.perf_counter()
-        r.noisy_depth(z.reshape(480, 640), cosi.reshape(480, 640), np.random.default_rng(0))
-        e = time.perf_counter()
-        parts["ray cast (Open3D RaycastingScene)"] += b - a
-        parts["texture + baked lamps/shadows"] += max((c - b) - (b - a), 0.0)
-        parts["optics + sensor noise + response"] += d - c
-        parts["depth errors (D435 model)"] += e - d
-    cpu0 = time.process_time()
-    for i in idx:
-        r.render(T[i], ts[i], index=int(i))
-    cpu_ms = 1000 * (time.process_time() - cpu0) / len(idx)
-    tab = Table("synth: generation speed, 640x480 (ms per frame)", ["step", "ms/frame"],
-                notes=[f"Load average {load:.1f} on {os.cpu_count()} cores while measuring (the machine is shared): "
-                       "figures are upper bounds of an idle machine's.",
-                       f"site {t_site:.2f} s, renderer setup (textures, light-map bake with shadow rays) "
-                       f"{t_setup:.2f} s, "
-                       f"{len(site.triangles)} triangles, {len(site.lamps)} lamps, {r._lm_n} light-map texels of "
-                       f"{100 * r.lightmap_texel_m:.0f} cm.",
-                       "CPU time per frame: process CPU time of the one-thread loop (all threads of the process), "
-                       "less loaded than wall time; 2 cores / CPU time is the frame rate an idle 2-core machine "
-                       "could reach with 2 workers."])
-    for k, v in parts.items():
-        tab.add(k, 1000 * v / len(idx))
-    tab.add("total (one thread, wall)", 1000 * sum(parts.values()) / len(idx))
-    tab.add("CPU time per frame (ms)", cpu_ms)
-    tab.add("2 cores / CPU time: frames/s an idle 2-core machine could reach", 2000.0 / max(cpu_ms, 1e-9))
+            sig, c = _cpu(lambda: cv2.GaussianBlur(sig, (0, 0), rr.camera.blur_sigma_px))
+            steps["optical blur"][col] += c
+            steps["sensor + response"][col] += _cpu(lambda: rr._expose(sig, rng))[1]
+            steps["depth errors"][col] += _cpu(lambda: rr.noisy_depth(z.reshape(480, 640), cosi.reshape(480, 640),
+                                                                      rng))[1]
+            steps["render() total"][col] += _cpu(lambda: rr.render(T[i], ts[i], rng))[1]
+    for name, (a_, b_) in steps.items():
+        tab.add(name, 1000 * a_ / len(idx), 1000 * b_ / len(idx))
+    tab.add("2 cores / render() CPU time: frames/s (render only, no writing)",
+            2.0 * len(idx) / max(steps["render() total"][0], 1e-9), 2.0 * len(idx) / max(steps["render() total"][1], 1e-9))
     for w in (1, 2):
         a = time.perf_counter()
         for _ in render_frames(r, ts[idx], T[idx], workers=w):
             pass
-        dt = time.perf_counter() - a
-        tab.add(f"render_frames, {w} worker(s): frames/s", len(idx) / dt)
-    r_half = Renderer(site, d435_intrinsics(320, 240), atlas=r.atlas)
-    a = time.perf_counter()
-    for _ in render_frames(r_half, ts[idx], T[idx], workers=2):
-        pass
-    tab.add("render_frames 320x240, 2 workers: frames/s", len(idx) / (time.perf_counter() - a))
-    tmp = Path(getattr(args, "out", "bench_results")) / ".synth_bench.bag"
-    try:
-        from ..synth.generate import generate
-
-        for side in tmp.parent.glob(".synth_bench.*"):
-            side.unlink()
-        a = time.perf_counter()
-        generate(tmp, frames=n_speed, seed=0, fmt="bag", overwrite=True)
-        tab.add("generate() to a .bag incl. setup: frames/s", n_speed / (time.perf_counter() - a))
-    finally:
-        for side in tmp.parent.glob(".synth_bench.*"):
-            side.unlink()
-    tab.notes.append(f"load average {os.getloadavg()[0]:.1f} at the end of the speed runs.")
+        tab.add(f"render_frames, {w} worker(s): frames/s (wall)", len(idx) / (time.perf_counter() - a), None)
+    tab.notes.append(f"load average {os.getloadavg()[0]:.1f} at the end of the step timings.")
     tables.append(tab)
+    del ref
 
     # ---- what a KLT front end sees, depth errors ---------------------------------------------
     klt = Table("synth: frames along the 300-frame loop as a KLT tracker sees them",

@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 KITCHEN = "redkitchen_0000_0499"
 ENHANCERS = ("none", "gamma", "auto-gamma", "clahe", "msrcr", "lime", "zero-dce", "zero-dce-pp", "uvle")
+LAST_SUMMARY: dict = {}  # (sequence, method, enhancer) -> median, spread, per-seed ATEs of the last run_suite
 KITCHEN_CAMERA = ["camera.fx=525", "camera.fy=525", "camera.cx=320", "camera.cy=240", "camera.depth_fx=585",
                   "camera.depth_fy=585", "camera.depth_cx=320", "camera.depth_cy=240", "camera.depth_to_color_x_m=0.025"]
 
@@ -143,16 +144,48 @@ def rpe_rmse(est: dict[int, np.ndarray], gt: dict[int, np.ndarray], delta: int =
     return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
 
 
-def evaluate(poses: dict[int, np.ndarray], frames: list[dict]) -> dict:
+#: phases of the ``dim-to-dark`` schedule (fractions of the sequence): dim, the ramp, very dark
+PHASES = ((0.0, 0.2), (0.2, 0.6), (0.6, 1.0))
+
+
+def phase_rmse(poses: dict[int, np.ndarray], ref: dict[int, np.ndarray], n: int) -> list[float]:
+    """Position RMSE per phase of the schedule after ONE Sim(3) alignment of the whole run to ``ref``."""
+    idx = [i for i in sorted(poses) if i in ref]
+    if len(idx) < 3:
+        return [float("nan")] * len(PHASES)
+    E = np.stack([poses[i][:3, 3] for i in idx])
+    G = np.stack([ref[i][:3, 3] for i in idx])
+    S = umeyama(E, G, with_scale=True)
+    e = np.linalg.norm(S.apply_points(E) - G, axis=1)
+    ia = np.asarray(idx)
+    out = []
+    for a, b in PHASES:
+        m = (ia >= a * n) & (ia < b * n)
+        out.append(float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else float("nan"))
+    return out
+
+
+def evaluate(poses: dict[int, np.ndarray], frames: list[dict], ref: dict[int, np.ndarray] | None = None) -> dict:
+    """ATE (Sim(3), SE(3)), scale, RPE 1 s, ATE per schedule phase; ``vs_ref``: Sim(3) RMSE against
+    ``ref`` (the same method's run on the lit frames), i.e. what the darkness costs with the
+    ground truth's own error taken out."""
     gt = {f["index"]: f["gt"] for f in frames if f["gt"] is not None}
     idx = [i for i in sorted(poses) if i in gt]
+    nan = float("nan")
     if len(idx) < 3:
-        return {"ate_sim3": float("nan"), "ate_se3": float("nan"), "scale": float("nan"), "rpe": float("nan")}
+        return {"ate_sim3": nan, "ate_se3": nan, "scale": nan, "rpe": nan, "phases": [nan] * len(PHASES), "vs_ref": nan}
     E = np.stack([poses[i][:3, 3] for i in idx])
     G = np.stack([gt[i][:3, 3] for i in idx])
     a3, s = ate_rmse(E, G, True)
     a6, _ = ate_rmse(E, G, False)
-    return {"ate_sim3": a3, "ate_se3": a6, "scale": s, "rpe": rpe_rmse(poses, gt)}
+    n = max(f["index"] for f in frames) + 1
+    vs = nan
+    if ref is not None:
+        common = [i for i in idx if i in ref]
+        if len(common) >= 3:
+            vs, _ = ate_rmse(np.stack([poses[i][:3, 3] for i in common]), np.stack([ref[i][:3, 3] for i in common]), True)
+    return {"ate_sim3": a3, "ate_se3": a6, "scale": s, "rpe": rpe_rmse(poses, gt), "phases": phase_rmse(poses, gt, n),
+            "vs_ref": vs}
 
 
 # --------------------------------------------------------------------------------------------
@@ -168,7 +201,12 @@ def run_ours(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, cfg,
                            for f, g in zip(frames, greys)))
     poses = {r.index: r.world_from_cam for r in res if r.world_from_cam is not None}
     st = [r.status for r in res]
+    n = len(res)
+    inl = np.array([r.inliers if r.source in ("pnp", "reloc-pnp") else 0 for r in res], float)
+    trk = np.array([r.tracked for r in res], float)
+    by_phase = lambda a: [float(a[int(x * n):max(int(x * n) + 1, int(y * n))].mean()) for x, y in PHASES]  # noqa: E731
     return {"poses": poses, "ms": float(np.mean([r.ms for r in res])), "share": len(poses) / max(1, len(res)),
+            "inliers": by_phase(inl), "tracked": by_phase(trk), "keyframes": sum(r.keyframe for r in res),
             "segments": len({r.segment for r in res if r.segment >= 0}), "lost": st.count("lost"),
             "relocalised": st.count("relocalised"), "depth_carried": sum(r.source in ("icp", "reloc-icp") for r in res)}
 
@@ -179,6 +217,8 @@ def run_frame_to_frame(frames: list[dict], greys: list[np.ndarray], intr: Intrin
     from ..track.rgbd import sample_depth
     from ..track.vo import seed_rng, solve_pnp
 
+    if cfg.rgbd_ransac_threshold_px > 0:  # the same PnP threshold as our RGB-D tracker
+        cfg = replace(cfg, ransac_threshold_px=cfg.rgbd_ransac_threshold_px)
     fe = KLTFrontEnd(cfg)
     poses, pose = {}, np.eye(4)
     prev = None
@@ -243,24 +283,33 @@ def run_open3d_odometry(frames: list[dict], greys: list[np.ndarray], intr: Intri
 # --------------------------------------------------------------------------------------------
 
 COLUMNS = ["sequence", "method", "enhancer", "runs", "ATE Sim3 median (m)", "ATE Sim3 min-max (m)", "ATE SE3 (m)",
-           "scale", "RPE 1 s (m)", "with pose", "segments", "lost", "depth-carried", "ms/frame"]
+           "scale", "RPE 1 s (m)", "ATE by phase dim / ramp / very dark (m)", "vs own lit run (m)",
+           "PnP inliers dim / ramp / very dark", "with pose", "segments", "lost", "depth-carried", "ms/frame"]
 
 
-def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], frames: list[dict]) -> dict:
-    ev = [evaluate(r["poses"], frames) for r in runs]
+def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], frames: list[dict],
+         ref: dict | None = None) -> dict:
+    ev = [evaluate(r["poses"], frames, ref) for r in runs]
     a3 = np.array([e["ate_sim3"] for e in ev])
     med = lambda k: float(np.median([e[k] for e in ev]))  # noqa: E731
     mm = lambda k: float(np.median([r[k] for r in runs]))  # noqa: E731
     spread = f"{np.nanmin(a3):.4f}-{np.nanmax(a3):.4f}" if len(a3) > 1 else "–"
+    ph = np.median(np.array([e["phases"] for e in ev]), axis=0)
+    phases = " / ".join(f"{v:.4f}" for v in ph)
+    inl = (" / ".join(f"{v:.0f}" for v in np.median(np.array([r["inliers"] for r in runs]), axis=0))
+           if all("inliers" in r for r in runs) else "–")
     table.add(seq_name, method, enh, len(runs), float(np.median(a3)), spread, med("ate_se3"), med("scale"), med("rpe"),
+              phases, med("vs_ref") if ref is not None else None, inl,
               f"{100 * mm('share'):.1f} %", int(mm("segments")), int(mm("lost")), int(mm("depth_carried")), mm("ms"))
-    return {"ate_sim3": float(np.median(a3)), "spread": spread}
+    return {"ate_sim3": float(np.median(a3)), "spread": spread, "runs": [float(x) for x in a3]}
 
 
 def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhancers=ENHANCERS,
               peers=("klt-lowq", "orb", "frame-to-frame", "open3d"), peer_enhancers=None,
-              sequences=("redkitchen-dark", "redkitchen-lit"), o3d_stride: int = 1, peer_seeds: int | None = None,
-              o3d_enhancers=None, speed: bool = True) -> list[Table]:
+              sequences=("redkitchen-lit", "redkitchen-dark"), o3d_stride: int = 1, peer_seeds: int | None = None,
+              o3d_enhancers=None, speed: bool = True, track_overrides: dict | None = None, ours: bool = True) -> list[Table]:
+    """The comparison (see the module docstring). ``peer_enhancers`` / ``o3d_enhancers`` reduce the
+    enhancers the peers run under (default: all); the table notes say which were run."""
     from ..synth.darken import DarkenParams
     from ..track.config import TrackConfig
 
@@ -269,13 +318,32 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
     acc.notes.append(f"Seeded methods: median over {seeds} seeds (peers: {peer_seeds or seeds}), spread min-max. Open3D odometry is deterministic "
                      "(one run). ms/frame: tracker only, enhancement excluded; load average at the start: "
                      f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other jobs inflate the times).")
-    speed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
+    acc.notes.append("ATE by phase: the run aligned once (Sim(3)) to the ground truth, RMSE over the frames of each phase "
+                     "of the schedule (first 20 % dim, ramp to 60 %, very dark after). vs own lit run: Sim(3) RMSE "
+                     "against the same method's first run on the lit frames (what the darkness costs, with the "
+                     "KinectFusion ground truth's own error of a few cm taken out). PnP inliers: mean per frame by phase.")
+    espeed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
     peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
     o3d_enhancers = peer_enhancers if o3d_enhancers is None else tuple(o3d_enhancers)
     pseeds = seeds if peer_seeds is None else peer_seeds
+    acc.notes.append(f"Enhancers: ours under {', '.join(enhancers)}; klt-lowq / orb / frame-to-frame peers under "
+                     f"{', '.join(peer_enhancers)}; Open3D odometry under {', '.join(o3d_enhancers)}"
+                     f"{' (every %dth frame)' % o3d_stride if o3d_stride > 1 else ''}.")
     seq = kitchen_sequence(data_dir, n_frames, registered=True)
     intr = seq.intrinsics
-    base = TrackConfig()
+    base = replace(TrackConfig(), **(track_overrides or {}))
+    if track_overrides:
+        acc.notes.append(f"Tracker settings changed from the defaults: {track_overrides}.")
+    lit_ref: dict[str, dict] = {}  # method -> poses of its first run on the lit frames
+    summary: dict[tuple[str, str, str], dict] = {}
+    yield_partial = getattr(run_suite, "partial", None)
+
+    def row(seq_name, method, enh, runs, frames, lit):
+        if lit:
+            lit_ref[method] = runs[0]["poses"]
+        summary[(seq_name, method, enh)] = _row(acc, seq_name, method, enh, runs, frames,
+                                                None if lit else lit_ref.get(method))
+
     for seq_name in sequences:
         dark = seq_name.endswith("dark")
         params = DarkenParams(schedule="dim-to-dark", seed=0) if dark else None
@@ -283,7 +351,6 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
         frames = load_frames(seq, params)
         log.info("%s: %d frames loaded in %.1f s", seq_name, len(frames), time.perf_counter() - t0)
         mean = float(np.mean([f["grey"].mean() for f in frames[-len(frames) // 3:]]))
-        yield_partial = getattr(run_suite, "partial", None)
         acc.notes.append(f"{seq_name}: {len(frames)} frames, mean grey of the last third {mean:.1f}/255.")
         for enh in (enhancers if dark else ("none",)):
             try:
@@ -293,27 +360,32 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
                 log.warning("enhancer %s skipped: %s", enh, e)
                 continue
             if dark:
-                speed.add(enh, ems)
-            runs = [run_ours(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
-            _row(acc, seq_name, "ours (klt)", enh, runs, frames)
+                espeed.add(enh, ems)
+            if ours:
+                runs = [run_ours(frames, greys, intr, replace(base, seed=s)) for s in range(seeds)]
+                row(seq_name, "ours (klt)", enh, runs, frames, not dark)
             for p in (peers if (enh in peer_enhancers or not dark) else ()):
                 if p in ("klt-lowq", "orb"):
                     runs = [run_ours(frames, greys, intr, replace(base, frontend=p, seed=s)) for s in range(pseeds)]
-                    _row(acc, seq_name, f"ours ({p} front end)", enh, runs, frames)
+                    row(seq_name, f"ours ({p} front end)", enh, runs, frames, not dark)
                 elif p == "frame-to-frame":
                     runs = [run_frame_to_frame(frames, greys, intr, replace(base, seed=s)) for s in range(pseeds)]
-                    _row(acc, seq_name, "frame-to-frame KLT+PnP", enh, runs, frames)
-                elif p == "open3d" and (enh in o3d_enhancers or not dark):
-                    sub = frames[::o3d_stride]
-                    runs = [run_open3d_odometry(sub, greys[::o3d_stride], intr)]
-                    _row(acc, seq_name, "Open3D RGB-D odometry" + (f" (every {o3d_stride}th)" if o3d_stride > 1 else ""),
-                         enh, runs, sub)
+                    row(seq_name, "frame-to-frame KLT+PnP", enh, runs, frames, not dark)
+            if "open3d" in peers and (enh in o3d_enhancers or not dark):
+                sub = frames[::o3d_stride]
+                runs = [run_open3d_odometry(sub, greys[::o3d_stride], intr)]
+                row(seq_name, "Open3D RGB-D odometry" + (f" (every {o3d_stride}th)" if o3d_stride > 1 else ""),
+                    enh, runs, sub, not dark)
             log.info("%s / %s done", seq_name, enh)
             if yield_partial is not None:
                 yield_partial([acc])
     tables.append(acc)
-    if speed.rows:
-        tables.append(speed)
+    global LAST_SUMMARY
+    LAST_SUMMARY = summary
+    if "redkitchen-dark" in sequences:
+        tables.append(ranking_table(summary))
+    if espeed.rows:
+        tables.append(espeed)
     if speed:
         tables.append(speed_table(seq, intr))
         e = euroc_speed(data_dir)
@@ -322,6 +394,28 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
     acc.notes.append("synthetic dark site: measured through the whole pipeline in `lowlight-mapper bench pipeline` "
                      "(tracker ATE before refinement is its `vo_ate` column).")
     return tables
+
+
+def ranking_table(summary: dict) -> Table:
+    """The issue's target in one table: our tracker with UVLE-Net against every other dark run."""
+    t = Table("Target check: ours (klt) + uvle against every other run on the dark kitchen",
+              ["other run", "its ATE median (m)", "ours + uvle ATE median (m)", "difference (m)",
+               "seeds where ours + uvle is lower"])
+    me = summary.get(("redkitchen-dark", "ours (klt)", "uvle"))
+    if me is None:
+        t.add("ours (klt) + uvle was not run", None, None, None, None)
+        return t
+    for (sq, method, enh), v in summary.items():
+        if sq != "redkitchen-dark" or (method == "ours (klt)" and enh == "uvle"):
+            continue
+        others = v["runs"]
+        wins = sum(a < b for a, b in zip(me["runs"], others)) if len(others) == len(me["runs"]) else \
+            sum(a < float(np.median(others)) for a in me["runs"])
+        t.add(f"{method} + {enh}", v["ate_sim3"], me["ate_sim3"], me["ate_sim3"] - v["ate_sim3"],
+              f"{wins}/{len(me['runs'])}")
+    t.notes.append("Seed by seed when both runs have the same seeds (the same RANSAC seeds, different images), "
+                   "else each of ours against the other's median. Negative difference = ours + uvle lower.")
+    return t
 
 
 def speed_table(seq, intr: Intrinsics, n: int = 150) -> Table:
@@ -379,7 +473,16 @@ class _Head:
             yield self.seq[i]
 
 
+def _names(v, default):
+    if not v:
+        return tuple(default)
+    return tuple(x.strip() for x in str(v).split(",") if x.strip())
+
+
 def run(args) -> list[Table]:
+    """``bench track``: full = 500 frames, every enhancer, every peer, 5 seeds; ``--quick`` = 200 frames,
+    none/clahe/uvle, 3 seeds. ``--frames``, ``--enhancers``, ``--peer-enhancers``, ``--o3d-enhancers`` reduce a
+    run (the table notes record what ran)."""
     from ..data import shared_data_dir
 
     data = shared_data_dir(getattr(args, "data", None))
@@ -389,7 +492,8 @@ def run(args) -> list[Table]:
         return [t]
     quick = bool(getattr(args, "quick", False))
     seeds = args.seeds if getattr(args, "seeds", None) else (3 if quick else 5)
-    if quick:
-        return run_suite(data, n_frames=200, seeds=seeds, enhancers=("none", "clahe", "uvle"),
-                         peers=("klt-lowq", "orb", "frame-to-frame", "open3d"), o3d_stride=1)
-    return run_suite(data, n_frames=None, seeds=seeds)
+    n = getattr(args, "frames", None) or (200 if quick else None)
+    enh = _names(getattr(args, "enhancers", None), ("none", "clahe", "uvle") if quick else ENHANCERS)
+    peer_enh = _names(getattr(args, "peer_enhancers", None), enh)
+    o3d_enh = _names(getattr(args, "o3d_enhancers", None), peer_enh)
+    return run_suite(data, n_frames=n, seeds=seeds, enhancers=enh, peer_enhancers=peer_enh, o3d_enhancers=o3d_enh)

@@ -12,6 +12,10 @@ def register(sub) -> None:
     p.add_argument("--out", default="bench_results", help="output folder for SUITE.md / SUITE.json")
     p.add_argument("--data", default=None, help="shared data folder (default: ../shared/data or $LOWLIGHT_MAPPER_DATA)")
     p.add_argument("--seeds", type=int, default=None, help="seeds for random methods (default 5, quick 3)")
+    p.add_argument("--frames", type=int, default=None, help="track: frames of the kitchen (default 500, quick 200)")
+    p.add_argument("--enhancers", default=None, help="track: comma-separated enhancers for our tracker (default: all)")
+    p.add_argument("--peer-enhancers", default=None, help="track: enhancers the peer trackers run under (default: --enhancers)")
+    p.add_argument("--o3d-enhancers", default=None, help="track: enhancers Open3D odometry runs under (default: --peer-enhancers)")
     p.set_defaults(func=run)
 
 

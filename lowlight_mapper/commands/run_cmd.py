@@ -58,7 +58,13 @@ def print_summary(summary: dict, out) -> None:
         if st["status"] == "not applicable":
             print(f"  {name:<12} not applicable ({st.get('reason')})")
         else:
-            print(f"  {name:<12} {st['status']:<7} {st['seconds']:8.1f} s")
+            cpu = f"  (CPU {st['cpu_seconds']:.1f} s)" if st.get("cpu_seconds") and st["status"] == "ran" else ""
+            print(f"  {name:<12} {st['status']:<7} {st['seconds']:8.1f} s{cpu}")
+    rt = summary.get("realtime")
+    if rt:
+        print(f"  mapping ({' + '.join(n.split('_', 1)[1] for n in rt['stages'])}): {rt['seconds']:.1f} s for a "
+              f"{rt['recording_seconds']:.1f} s recording = {rt['realtime_factor']:.2f} x real time "
+              f"({rt['ms_per_frame']:.1f} ms/frame; load average {rt['load_avg_1min']})")
     for name in ("trajectory.tum", "mesh.ply", "mesh.glb", "sparse", "report.html"):
         if (root / name).exists():
             print(f"  {name:<15} {root / name}")

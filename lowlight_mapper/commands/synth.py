@@ -11,7 +11,10 @@ def register(sub) -> None:
                     "record a robot loop through lit and dark zones at 30 Hz as a RealSense-like camera "
                     "(640x480, fx=fy=615, D435 depth errors). Writes the recording with its ground-truth "
                     "trajectory and mesh beside it (NAME.groundtruth.tum, NAME.gt_mesh.ply; in a TUM folder "
-                    "groundtruth.txt and gt_mesh.ply).")
+                    "groundtruth.txt and gt_mesh.ply). Rendering uses compiled kernels (numba; the first run "
+                    "compiles them once: a few seconds) and keeps the site's baked lamp light maps in "
+                    "~/.cache/lowlight_mapper/lightmaps (or $LOWLIGHT_MAPPER_CACHE/lightmaps; "
+                    "LOWLIGHT_MAPPER_CACHE=off disables it).")
     p.add_argument("--out", required=True, help="output .bag file (format bag) or folder (format tum)")
     p.add_argument("--frames", type=int, default=300, help="number of frames at 30 Hz (default 300 = 10 s)")
     p.add_argument("--seed", type=int, default=0, help="site layout, textures, path sway and noise (default 0)")

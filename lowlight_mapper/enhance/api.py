@@ -74,6 +74,9 @@ class Enhancer:
     Attributes: ``name`` (method), ``cfg``; ``last_ms`` time of the last call per frame.
     """
 
+    #: whether the method reads the frame's colour (LIME: max over RGB); others get no colour copy
+    uses_color = False
+
     def __init__(self, cfg: EnhanceConfig):
         self.cfg = cfg
         self.name = cfg.method
@@ -95,8 +98,20 @@ class Enhancer:
             if g.ndim != 2 or g.dtype != np.uint8:
                 raise ValueError(f"grey frames must be (H, W) uint8, got {g.shape} {g.dtype}")
         greys = [g.astype(np.float32) / 255.0 for g in greys_u8]
-        colors = [None if c is None else c.astype(np.float32) / 255.0 for c in colors_u8]
+        colors = [None if c is None or not self.uses_color else c.astype(np.float32) / 255.0 for c in colors_u8]
         return self._enhance_grey(greys, colors)
+
+    def enhance_grey_batch(self, greys_u8: list[np.ndarray], colors_u8: list[np.ndarray | None] | None = None
+                           ) -> list[np.ndarray]:
+        """Enhanced grey ``(H, W) uint8`` of each frame, in order, and no colour output (the
+        pipeline's FrameStore derives colour on read, see :func:`lowlight_mapper.io.framestore.derived_color`).
+        ``colors_u8`` is only read by methods that use colour (:attr:`uses_color`)."""
+        if colors_u8 is None:
+            colors_u8 = [None] * len(greys_u8)
+        t0 = time.perf_counter()
+        outs = [_to_u8(e) for e in self._run(greys_u8, colors_u8)]
+        self.last_ms = (time.perf_counter() - t0) * 1000.0 / max(1, len(greys_u8))
+        return outs
 
     def enhance(self, grey_u8: np.ndarray, color_u8: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """Enhance one frame.
@@ -129,6 +144,7 @@ class ClassicEnhancer(Enhancer):
         from . import classic
 
         m = cfg.method
+        self.uses_color = m == "lime"
         if m == "gamma":
             self.fn = lambda g, c: classic.gamma(g, cfg.gamma)
         elif m == "clahe":
@@ -139,6 +155,22 @@ class ClassicEnhancer(Enhancer):
 
     def _enhance_grey(self, greys, colors):
         return [self.fn(g, c) for g, c in zip(greys, colors)]
+
+
+def _use_bf16(precision: str, dev) -> bool:
+    """bfloat16 inference on CPU: ``bf16`` asked for, or ``auto`` where oneDNN has fast bf16 kernels."""
+    if dev.type != "cpu" or precision == "fp32":
+        return False
+    import torch
+
+    try:
+        supported = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        supported = False
+    if precision == "bf16" and not supported:
+        log.warning("enhance.precision = bf16 but this CPU has no fast bfloat16 kernels; it will be slow")
+        return True
+    return supported
 
 
 def _torch_device(name: str):
@@ -182,6 +214,7 @@ class UVLEEnhancer(Enhancer):
             self.net = self.net.to(memory_format=torch.channels_last)
         self.downscale = cfg.downscale if downscale is None else downscale
         self._prev = None  # smoothed maps of the previous frame
+        self.bf16 = _use_bf16(getattr(cfg, "precision", "fp32"), self.dev)
 
     def reset(self) -> None:
         self._prev = None
@@ -204,6 +237,9 @@ class UVLEEnhancer(Enhancer):
             import torch
 
             x = x.contiguous(memory_format=torch.channels_last)
+            if self.bf16:
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    return self.net.maps(x)[:, :n].float()
         return self.net.maps(x)[:, :n]
 
     def _smooth(self, maps):

@@ -31,6 +31,9 @@ class EnhanceConfig:
     clahe_clip: float = 2.0  # CLAHE clip limit
     clahe_tiles: int = 8  # CLAHE tiles per side
     batch_size: int = 8  # frames per inference batch
+    # network arithmetic on CPU: fp32 | bf16 (oneDNN bfloat16, ~4x faster where the CPU has AMX /
+    # AVX512-BF16; maps differ by < 3e-3) | auto (bf16 where supported, else fp32). CUDA: always fp32
+    precision: str = "fp32"
     device: str = "auto"  # auto | cpu | cuda
 
     def validate(self) -> None:
@@ -38,6 +41,8 @@ class EnhanceConfig:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.update not in ("illumination", "bounded", "log"):
             raise ValueError(f"update must be illumination, bounded or log, got {self.update!r}")
+        if self.precision not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"precision must be fp32, bf16 or auto, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.max_gain != 0 and self.max_gain < 1.0:

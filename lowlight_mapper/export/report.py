@@ -398,7 +398,7 @@ def thumbnails_section(root: Path, summary: dict, n: int = 3) -> str:
     raw_imgs = _raw_frames(summary, sorted(darkest))
     cells = []
     for i in darkest:
-        enh = store.color(i) if store.root.is_dir() else None
+        enh = store.color(i, raw_imgs.get(i)) if store.root.is_dir() else None
         if enh is None and store.root.is_dir():
             try:
                 enh = store.grey(i)

@@ -23,9 +23,7 @@ def clean_mesh(mesh, min_component_triangles: int = 200) -> tuple[object, dict]:
     removed_small = 0
     pieces = 0
     if len(mesh.triangles) and min_component_triangles > 0:
-        clusters, n_tri, _area = mesh.cluster_connected_triangles()
-        clusters = np.asarray(clusters)
-        n_tri = np.asarray(n_tri)
+        clusters, n_tri = triangle_components(np.asarray(mesh.triangles), len(mesh.vertices))
         small = n_tri[clusters] < min_component_triangles
         removed_small = int(small.sum())
         pieces = int((n_tri < min_component_triangles).sum())
@@ -42,6 +40,28 @@ def clean_mesh(mesh, min_component_triangles: int = 200) -> tuple[object, dict]:
     }
     log.debug("mesh cleaning: %s", info)
     return mesh, info
+
+
+def triangle_components(triangles: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pieces of a mesh whose triangles connect through shared edges (as Open3D's
+    ``cluster_connected_triangles``, ~6x faster): ``(piece of each triangle (T,), triangles per piece)``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(triangles, dtype=np.int64)
+    T = len(F)
+    if T == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    e.sort(axis=1)
+    _, edge = np.unique(e[:, 0] * np.int64(n_vertices) + e[:, 1], return_inverse=True)
+    n_e = int(edge.max()) + 1
+    tri = np.tile(np.arange(T, dtype=np.int64), 3)
+    g = coo_matrix((np.ones(3 * T, np.int8), (tri, T + edge.reshape(-1))), shape=(T + n_e, T + n_e))
+    _, labels = connected_components(g, directed=False)
+    lab = labels[:T]
+    _, lab = np.unique(lab, return_inverse=True)
+    return lab.reshape(-1), np.bincount(lab.reshape(-1))
 
 
 def decimate_mesh(mesh, target_triangles: int):

@@ -16,11 +16,18 @@ class FuseConfig:
     depth_max: float = 4.0  # metres (D435 useful range; its error grows with the square of depth)
     depth_scale: float = 1.0  # metres per unit of the depth the stage receives (Frame.depth_m: 1.0)
     weight_threshold: float = 3.0  # extract where at least this many observations agree
-    block_resolution: int = 16  # voxels per block edge
-    block_count: int = 2000  # initial hash map capacity in blocks, preallocated (2000 x 16^3 voxels = 160 MiB); grows on demand
+    # voxels per block edge: 8 hugs the truncation band tighter than 16 (about half the voxels per frame,
+    # integration ~1.7x faster, same F-score on the demo: docs/notes/fuse.md)
+    block_resolution: int = 8
+    block_count: int = 16000  # initial hash map capacity in blocks, preallocated (16000 x 8^3 voxels = 160 MiB); grows on demand
     edge_filter_m: float = 0.1  # flying pixels: drop pixels whose 3x3 depth range exceeds this at 1 m (scaled by depth beyond 1 m); 0 = off
     device: str = "auto"  # auto | cpu | cuda
-    stride: int = 1  # integrate every n-th frame that has a pose
+    # which frames with a pose are integrated: motion (a frame once the camera moved min_translation_m
+    # or turned min_rotation_deg since the last integrated one) | all (then every stride-th)
+    select: str = "all"
+    min_translation_m: float = 0.05  # select: motion
+    min_rotation_deg: float = 5.0  # select: motion
+    stride: int = 1  # select: all: integrate every n-th frame that has a pose
     max_dt: float = 0.005  # s: a trajectory pose belongs to the frame with a timestamp this close
     color_source: str = "auto"  # auto (enhanced frames, else recording) | enhanced | recording | none
     min_component_triangles: int = 200  # cleaning: drop smaller connected pieces
@@ -47,6 +54,10 @@ class FuseConfig:
             raise ValueError(f"fuse.edge_filter_m must be >= 0, got {self.edge_filter_m}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"fuse.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.select not in ("all", "motion"):
+            raise ValueError(f"fuse.select must be all or motion, got {self.select!r}")
+        if self.min_translation_m < 0 or self.min_rotation_deg < 0:
+            raise ValueError("fuse.min_translation_m and fuse.min_rotation_deg must be >= 0")
         if self.stride < 1:
             raise ValueError(f"fuse.stride must be >= 1, got {self.stride}")
         if self.max_dt <= 0:

@@ -1,22 +1,33 @@
-"""The fuse stage: every frame with a pose -> TSDF -> cleaned mesh, point cloud, stats.
+"""The fuse stage: the frames with a pose -> TSDF -> cleaned mesh, point cloud, stats.
 
 ``fuse_stage(cfg, seq, trajectory, frames, out_dir)`` writes into ``out_dir``:
 
 - ``mesh.ply``: the cleaned marching-cubes mesh, binary PLY with vertex colours and normals;
 - ``mesh_decimated.ply``: a light viewing copy (only with ``fuse.decimate_triangles > 0``);
-- ``pointcloud.ply``: the TSDF zero-crossing points with colours and normals;
+- ``pointcloud.ply``: the TSDF zero-crossing points (the marching-cubes vertices, on voxel
+  edges, before small pieces are removed) with colours and normals;
 - ``site_from_world.txt``: 4x4 transform applied to both (only with ``fuse.site_frame``);
 - ``stats.json``: frames integrated, blocks, voxels, triangles, ms/frame, peak memory.
 
-Colours come from the enhanced frames (``frames``, a FrameStore with colour) so dark zones get
-readable colour; without those from the recording's colour, then its grey image.
+Colours come from the enhanced frames (``frames``, a FrameStore: stored colour, or colour derived
+from the recording's colour and the enhanced grey) so dark zones get readable colour; without
+those from the recording's colour, then its grey image.
+
+Which frames are integrated (``fuse.select``): ``all`` frames with a pose (default; then every
+``fuse.stride``-th), or ``motion``: a frame is integrated when the camera has moved
+``fuse.min_translation_m`` or turned ``fuse.min_rotation_deg`` since the last integrated frame
+(the first and the last frame with a pose always are). Skipping frames is ~2x faster but costs
+F-score on a noisy depth camera (fewer observations average the noise and pass
+``weight_threshold``): F@2cm 0.939 -> 0.890 on the demo at 5 cm / 5 deg; see docs/notes/fuse.md.
+
+Speed: only the selected frames are decoded (depth as the file's uint16, colour only when the
+mesh is coloured), in a background thread that also filters the depth and derives the colour,
+while Open3D integrates the previous frame (its kernels use every core).
 """
 
 from __future__ import annotations
 
 import logging
-import queue
-import threading
 import time
 from pathlib import Path
 from typing import Iterator
@@ -30,7 +41,7 @@ from .config import FuseConfig
 
 log = logging.getLogger(__name__)
 
-VERSION = 2
+VERSION = 3  # 3: motion-based frame selection, uint16 depth path, point cloud from the mesh vertices
 
 
 def match_poses(seq_timestamps: np.ndarray, trajectory: Trajectory, max_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -40,59 +51,32 @@ def match_poses(seq_timestamps: np.ndarray, trajectory: Trajectory, max_dt: floa
     return ia[order], trajectory.world_from_cam[ib[order]]
 
 
-def _prefetch(gen: Iterator, depth: int = 3) -> Iterator:
-    """Run ``gen`` in a background thread, ``depth`` items ahead (decoding overlaps integration)."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-    done = object()
-
-    def worker():
-        try:
-            for item in gen:
-                while not stop.is_set():
-                    try:
-                        q.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            q.put(done)
-        except BaseException as e:  # handed to the consumer
-            q.put(e)
-
-    t = threading.Thread(target=worker, name="fuse-prefetch", daemon=True)
-    t.start()
-    try:
-        while True:
-            item = q.get()
-            if item is done:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
-        t.join(timeout=5)
-
-
-def _frames_with_poses(seq, indices: np.ndarray) -> Iterator:
-    wanted = set(int(i) for i in indices)
-    if getattr(seq, "random_access", True):
-        for i in indices:
-            yield seq[int(i)]
-    else:
-        last = int(indices[-1]) if len(indices) else -1
-        for f in seq:
-            if f.index > last:
-                break
-            if f.index in wanted:
-                yield f
+def select_frames(cfg: FuseConfig, indices: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Positions (into ``indices``/``poses``) of the frames to integrate (``fuse.select``, ``fuse.stride``)."""
+    n = len(indices)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    if cfg.select == "all":
+        return np.arange(0, n, cfg.stride, dtype=np.int64)
+    keep = [0]
+    cos_min = np.cos(np.radians(cfg.min_rotation_deg))
+    last = poses[0]
+    for k in range(1, n):
+        p = poses[k]
+        moved = np.linalg.norm(p[:3, 3] - last[:3, 3]) >= cfg.min_translation_m
+        # angle between the rotations: trace(R_a^T R_b) = 1 + 2 cos(theta)
+        c = (np.trace(last[:3, :3].T @ p[:3, :3]) - 1.0) / 2.0
+        if moved or c <= cos_min:
+            keep.append(k)
+            last = p
+    if keep[-1] != n - 1:
+        keep.append(n - 1)
+    return np.asarray(keep, np.int64)
 
 
 def _pick_color(cfg: FuseConfig, frame, frames) -> tuple[np.ndarray | None, str]:
     if cfg.color_source in ("auto", "enhanced") and frames is not None:
-        c = frames.color(frame.index) if frame.index in frames else None
+        c = frames.color(frame.index, frame.color_u8, frame.grey_u8) if frame.index in frames else None
         if c is not None:
             return c, "enhanced"
         if cfg.color_source == "enhanced" and frame.index in frames:
@@ -104,8 +88,39 @@ def _pick_color(cfg: FuseConfig, frame, frames) -> tuple[np.ndarray | None, str]
     return None, "none"
 
 
+def _prepared(cfg: FuseConfig, seq, indices: np.ndarray, frames, with_color: bool) -> Iterator[dict]:
+    """Decode, filter and colour the frames ``indices`` (runs in the prefetch thread)."""
+    from ..io.stream import depth_of, read_frames
+    from .tsdf import filter_depth, filter_depth_u16
+
+    for frame in read_frames(seq, indices, color=True, depth=True, depth_as_u16=True):
+        depth, units = depth_of(frame)
+        item = {"frame": frame, "depth": None}
+        if depth is None:
+            yield item
+            continue
+        k = frame.intrinsics
+        if depth.shape != (k.height, k.width):
+            raise StageError(f"frame {frame.index}: depth is {depth.shape[::-1]} but intrinsics say "
+                             f"{k.width}x{k.height}; depth must be registered to the image")
+        if depth.dtype == np.uint16:
+            scale = units * cfg.depth_scale
+            d = filter_depth_u16(depth, scale, cfg.depth_min, cfg.depth_max, cfg.edge_filter_m)
+            raw_valid = int(np.count_nonzero(depth))
+        else:
+            scale = None
+            dm = depth if cfg.depth_scale == 1.0 else depth.astype(np.float32) * np.float32(cfg.depth_scale)
+            d = filter_depth(dm, cfg.depth_min, cfg.depth_max, cfg.edge_filter_m)
+            raw_valid = int(np.count_nonzero(dm > 0))
+        color, src = _pick_color(cfg, frame, frames) if with_color else (None, "none")
+        item.update(depth=d, scale=scale, raw_valid=raw_valid, color=color, source=src)
+        frame.color_u8 = frame.grey_u8 = None  # the prepared arrays are all the consumer needs
+        yield item
+
+
 def fuse_frames(cfg: FuseConfig, seq, indices: np.ndarray, poses: np.ndarray, frames=None):
     """Integrate the frames ``indices`` of ``seq`` at ``poses``; returns (TSDFVolume, info dict)."""
+    from ..io.stream import prefetch
     from .tsdf import TSDFVolume
 
     vol = TSDFVolume(cfg.voxel_size, cfg.trunc_voxels, cfg.depth_min, cfg.depth_max, cfg.block_resolution,
@@ -115,21 +130,19 @@ def fuse_frames(cfg: FuseConfig, seq, indices: np.ndarray, poses: np.ndarray, fr
     no_depth = 0
     warned_dist = False
     t0 = time.perf_counter()
-    for frame in progress(_prefetch(_frames_with_poses(seq, indices)), total=len(indices), desc="fuse"):
-        if frame.depth_m is None:
+    items = prefetch(_prepared(cfg, seq, indices, frames, vol.with_color), depth=4, name="fuse-read")
+    for it in progress(items, total=len(indices), desc="fuse"):
+        frame = it["frame"]
+        if it["depth"] is None:
             no_depth += 1
             continue
         k = frame.intrinsics
         if k.has_distortion and not warned_dist:
             log.warning("frame %d has lens distortion %s; fusing as pinhole", frame.index, k.dist)
             warned_dist = True
-        if frame.depth_m.shape != (k.height, k.width):
-            raise StageError(f"frame {frame.index}: depth is {frame.depth_m.shape[::-1]} but intrinsics say "
-                             f"{k.width}x{k.height}; depth must be registered to the image")
-        color, src = _pick_color(cfg, frame, frames) if vol.with_color else (None, "none")
-        sources[src] = sources.get(src, 0) + 1
-        depth = frame.depth_m if cfg.depth_scale == 1.0 else frame.depth_m.astype(np.float32) * np.float32(cfg.depth_scale)
-        vol.integrate(depth, k.K, pose_of[frame.index], color)
+        sources[it["source"]] = sources.get(it["source"], 0) + 1
+        vol.integrate(it["depth"], k.K, pose_of[frame.index], it["color"], depth_scale=it["scale"],
+                      prefiltered=True, raw_valid=it["raw_valid"])
     wall = time.perf_counter() - t0
     if no_depth:
         log.warning("%d frames with a pose had no depth and were skipped", no_depth)
@@ -158,22 +171,29 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
     if len(indices) == 0:
         raise StageError(f"none of the {len(trajectory)} trajectory poses matches a frame timestamp within "
                          f"{cfg.max_dt} s (fuse.max_dt)")
-    if cfg.stride > 1:
-        indices, poses = indices[::cfg.stride], poses[::cfg.stride]
-    log.info("fusing %d of %d frames (voxel %.3f m, trunc %.3f m, depth %.2f-%.2f m)", len(indices), len(seq),
-             cfg.voxel_size, cfg.voxel_size * cfg.trunc_voxels, cfg.depth_min, cfg.depth_max)
+    n_with_pose = len(indices)
+    sel = select_frames(cfg, indices, poses)
+    indices, poses = indices[sel], poses[sel]
+    log.info("fusing %d of %d frames with a pose (%s; voxel %.3f m, trunc %.3f m, depth %.2f-%.2f m)", len(indices),
+             n_with_pose, cfg.select, cfg.voxel_size, cfg.voxel_size * cfg.trunc_voxels, cfg.depth_min, cfg.depth_max)
     vol, run_info = fuse_frames(cfg, seq, indices, poses, frames)
     t0 = time.perf_counter()
     mesh = vol.extract_mesh(cfg.weight_threshold)
-    pcd = vol.extract_point_cloud(cfg.weight_threshold)
     extract_s = time.perf_counter() - t0
     stats = vol.stats()
     del vol  # free the voxel blocks before cleaning
+    t0 = time.perf_counter()
+    mesh.compute_vertex_normals()
+    pcd = o3d.geometry.PointCloud(mesh.vertices)  # the zero crossings, before the small pieces go
+    pcd.normals = mesh.vertex_normals
+    if mesh.has_vertex_colors():
+        pcd.colors = mesh.vertex_colors
     mesh, clean_info = clean_mesh(mesh, cfg.min_component_triangles)
     if len(mesh.triangles) == 0:
         raise StageError("the fused mesh is empty: check depth scale, depth range and poses "
                          f"({stats['frames_integrated']} frames integrated, {stats['blocks']} blocks)")
     mesh.compute_vertex_normals()
+    clean_s = time.perf_counter() - t0
     site_info = None
     if cfg.site_frame:
         try:
@@ -190,6 +210,7 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
             site_info["applied"] = True
     if cfg.point_cloud_voxel > 0:
         pcd = pcd.voxel_down_sample(cfg.point_cloud_voxel)
+    t0 = time.perf_counter()
     write_mesh_atomic(mesh, out_dir / "mesh.ply")
     write_point_cloud_atomic(pcd, out_dir / "pointcloud.ply")
     files = ["mesh.ply", "pointcloud.ply"]
@@ -200,11 +221,16 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
         stats["decimated_triangles"] = len(dec.triangles)
     if site_info and site_info.get("applied"):
         files.append("site_from_world.txt")
+    write_s = time.perf_counter() - t0
     bb = mesh.get_axis_aligned_bounding_box()
     stats.update(run_info)
     stats.update(clean_info)
     stats.update({
-        "frames_with_pose": int(len(indices)),
+        "frames_with_pose": int(n_with_pose),
+        "frames_selected": int(len(indices)),
+        "select": cfg.select,
+        "clean_s": round(clean_s, 3),
+        "write_s": round(write_s, 3),
         "frames_in_recording": len(seq),
         "area_m2": round(mesh_area(mesh), 3),
         "points": len(pcd.points),
@@ -220,5 +246,6 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
     log.info("fused %d frames: %d triangles, %.1f m^2, %.1f ms/frame integrate, %.1f fps overall",
              stats["frames_integrated"], stats["triangles"], stats["area_m2"], stats["integrate_ms_per_frame"],
              stats["fps"] or 0.0)
-    return {k: stats[k] for k in ("frames_integrated", "blocks", "voxels", "triangles", "vertices", "area_m2",
-                                  "integrate_ms_per_frame", "fps", "peak_rss_mib", "lost_blocks")} | {"files": files}
+    return {k: stats[k] for k in ("frames_integrated", "frames_with_pose", "blocks", "voxels", "triangles", "vertices",
+                                  "area_m2", "integrate_ms_per_frame", "fps", "peak_rss_mib", "lost_blocks",
+                                  "extract_s", "clean_s", "write_s")} | {"files": files}

@@ -51,6 +51,36 @@ def filter_depth(depth_m: np.ndarray, depth_min: float, depth_max: float, edge_f
     return out
 
 
+def filter_depth_u16(depth_u16: np.ndarray, depth_scale: float, depth_min: float, depth_max: float,
+                     edge_filter_m: float) -> np.ndarray:
+    """:func:`filter_depth` on raw depth units (``metres = value x depth_scale``); returns uint16.
+
+    The same rule in the sensor's units, without a float copy of the frame (~4x cheaper):
+    out of range and flying pixels become 0.
+    """
+    import cv2
+
+    d = np.ascontiguousarray(depth_u16, dtype=np.uint16)
+    lo = max(1, int(np.ceil(depth_min / depth_scale - 1e-6)))
+    hi = min(65535, int(np.floor(depth_max / depth_scale + 1e-6)))
+    mask = cv2.inRange(d, lo, hi)  # 255 = valid
+    out = cv2.bitwise_and(d, d, mask=mask)
+    if edge_filter_m > 0:
+        kernel = np.ones((3, 3), np.uint8)
+        dmax = cv2.dilate(out, kernel)
+        invalid_high = out.copy()
+        invalid_high[mask == 0] = 65535  # invalid pixels never set the minimum
+        dmin = cv2.erode(invalid_high, kernel)
+        rng = cv2.subtract(dmax, dmin)  # saturating: 0 where only invalid neighbours
+        # flying: range > edge * max(z, 1 m), all in depth units (float32 as filter_depth)
+        one_m = np.float32(1.0 / depth_scale)
+        thr = cv2.max(out.astype(np.float32), float(one_m))
+        flying = cv2.compare(rng.astype(np.float32), thr * np.float32(edge_filter_m), cv2.CMP_GT)
+        cv2.bitwise_and(flying, mask, dst=flying)
+        out[flying > 0] = 0
+    return out
+
+
 def resolve_device(device: str = "auto"):
     """``auto`` -> CUDA:0 when Open3D was built with CUDA and a GPU is present, else CPU:0."""
     import open3d.core as o3c
@@ -109,30 +139,47 @@ class TSDFVolume:
 
     # ---- integration ---------------------------------------------------------------------------
     def integrate(self, depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray,
-                  color_u8: np.ndarray | None = None) -> int:
-        """Integrate one depth frame (metres, 0 = invalid) seen from ``world_from_cam``.
+                  color_u8: np.ndarray | None = None, depth_scale: float | None = None,
+                  prefiltered: bool = False, raw_valid: int | None = None) -> int:
+        """Integrate one depth frame seen from ``world_from_cam``.
 
-        ``color_u8`` (H, W, 3) RGB is resized to the depth image when its size differs. Returns the
-        number of blocks the frame touched.
+        ``depth_m``: float metres (0 = invalid), or raw uint16 depth units when ``depth_scale``
+        (metres per unit) is given: then depth and an 8-bit colour go to Open3D as they are (its
+        ``(uint16, uint8)`` kernel), without float copies. ``prefiltered``: the depth already went
+        through :func:`filter_depth` / :func:`filter_depth_u16` with this volume's settings
+        (``raw_valid``: its count of valid pixels before filtering, for the stats).
+        ``color_u8`` (H, W, 3) RGB (or (H, W) grey) is resized to the depth image when its size
+        differs. Returns the number of blocks the frame touched.
         """
         import cv2
         import open3d as o3d
         import open3d.core as o3c
 
         t0 = time.perf_counter()
-        d = filter_depth(depth_m, self.depth_min, self.depth_max, self.edge_filter_m)
-        n_valid = int(np.count_nonzero(d))
+        raw = np.asarray(depth_m)
+        units = depth_scale is not None
+        if prefiltered:
+            d = raw
+        elif units:
+            d = filter_depth_u16(raw, depth_scale, self.depth_min, self.depth_max, self.edge_filter_m)
+        else:
+            d = filter_depth(raw, self.depth_min, self.depth_max, self.edge_filter_m)
+        n_valid = int(cv2.countNonZero(d))
         self.valid_pixels += n_valid
-        self.filtered_pixels += int(np.count_nonzero(np.asarray(depth_m) > 0)) - n_valid
+        if not prefiltered:
+            raw_valid = int(cv2.countNonZero(raw)) if raw.dtype == np.uint16 else int(np.count_nonzero(raw > 0))
+        if raw_valid is not None:
+            self.filtered_pixels += raw_valid - n_valid
         if n_valid == 0:
             self.frames += 1
             self.seconds += time.perf_counter() - t0
             return 0
         h, w = d.shape
-        depth_img = o3d.t.geometry.Image(o3c.Tensor(d)).to(self.device)
+        o3d_scale = 1.0 / depth_scale if units else 1.0
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
         intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
         extr = o3c.Tensor(np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64)))
-        coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, 1.0, self.depth_max,
+        coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, o3d_scale, self.depth_max,
                                                            self.trunc_voxels)
         n_blocks = int(coords.shape[0])
         hm = self.vbg.hashmap()
@@ -144,19 +191,20 @@ class TSDFVolume:
             self.grown += 1
         if self.with_color:
             if color_u8 is None:
-                c = np.full((h, w, 3), 0.5, np.float32)
+                c = np.full((h, w, 3), 128 if units else 0.5, np.uint8 if units else np.float32)
             else:
                 c = np.asarray(color_u8)
                 if c.ndim == 2:
-                    c = np.repeat(c[:, :, None], 3, axis=2)
+                    c = cv2.cvtColor(c, cv2.COLOR_GRAY2RGB)
                 if c.shape[:2] != (h, w):
                     c = cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
-                c = c.astype(np.float32) * np.float32(1.0 / 255.0)
+                if not units:  # Open3D takes (float depth, float colour) or (uint16 depth, uint8 colour)
+                    c = c.astype(np.float32) * np.float32(1.0 / 255.0)
             color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
-            self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, 1.0, self.depth_max,
+            self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, o3d_scale, self.depth_max,
                                self.trunc_voxels)
         else:
-            self.vbg.integrate(coords, depth_img, intr, extr, 1.0, self.depth_max, self.trunc_voxels)
+            self.vbg.integrate(coords, depth_img, intr, extr, o3d_scale, self.depth_max, self.trunc_voxels)
         # every touched block must now be in the map; count any that is not
         _, found = hm.find(coords)
         missing = n_blocks - int(found.to(o3c.int64).sum().item())

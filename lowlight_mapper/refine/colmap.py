@@ -17,6 +17,8 @@ Image ``k`` of the keyframe arrays is COLMAP image id ``k + 1`` (one camera, id 
 from __future__ import annotations
 
 import logging
+import re
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -477,7 +479,7 @@ def bundle_adjust(rec, cfg: RefineConfig, priors: dict[int, np.ndarray] | None =
         opts.ceres.loss_function_scale = cfg.loss_scale_px
         opts.ceres.solver_options.max_num_iterations = cfg.max_iterations
         opts.ceres.solver_options.num_threads = cfg.threads
-        opts.ceres.solver_options.function_tolerance = 1e-6  # relative cost change: stop at the tail
+        opts.ceres.solver_options.function_tolerance = cfg.function_tolerance  # relative cost change: stop at the tail
         opts.ceres.solver_options.parameter_tolerance = 1e-8
         conf = pycolmap.BundleAdjustmentConfig()
         reg = sorted(rec.reg_image_ids())
@@ -511,10 +513,13 @@ def bundle_adjust(rec, cfg: RefineConfig, priors: dict[int, np.ndarray] | None =
                 else:
                     conf.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
             ba = pycolmap.create_default_bundle_adjuster(opts, conf, rec)
+        t_solve = time.perf_counter()
         summary = ba.solve()
+        t_solve = time.perf_counter() - t_solve
         removed = filter_observations(rec, cfg.max_reproj_error_px)
         out["removed_observations"] += removed
         out["rounds"].append({"termination": str(summary.termination_type).split(".")[-1],
+                              "iterations": _iterations(summary), "solve_s": round(t_solve, 3),
                               "reproj_px": mean_reprojection_error(rec), "removed": removed})
         if removed <= 0.002 * max(1, out.get("observations", 0) or rec.compute_num_observations()):
             break  # (almost) nothing dropped: another round would not move anything
@@ -523,6 +528,12 @@ def bundle_adjust(rec, cfg: RefineConfig, priors: dict[int, np.ndarray] | None =
     log.info("bundle adjustment: reprojection %.3f -> %.3f px, %d observations dropped",
              out["reproj_before_px"], out["reproj_after_px"], out["removed_observations"])
     return out
+
+
+def _iterations(summary) -> int | None:
+    """Ceres iterations of a solve (from its brief report: 'Iterations: N')."""
+    m = re.search(r"Iterations:\s*(\d+)", summary.brief_report())
+    return int(m.group(1)) if m else None
 
 
 def _prior_spread(rec, priors: dict[int, np.ndarray]) -> float:

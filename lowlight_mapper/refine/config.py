@@ -25,20 +25,33 @@ class RefineConfig:
     prior_position_sigma_m: float = 0.05  # RGB-D: VO position prior std (priors mode; keeps metric scale)
     refine_intrinsics: bool = False  # also refine fx, fy (never the principal point); helps long sequences with assumed intrinsics
     max_iterations: int = 40  # Ceres iterations per bundle adjustment (VO starts close: 40 reach the same ATE as 100)
+    function_tolerance: float = 1e-4  # Ceres: stop when the cost changes by less than this (relative) in a step (demo: 1e-6 took 24+10 iterations, 1e-4 the same ATE in fewer)
     ba_rounds: int = 2  # BA, drop outlier observations, BA again
-    threads: int = -1  # Ceres threads (-1: all)
+    ba_before_loops: bool = False  # also bundle-adjust before loop detection (two BAs; the loop search then sees BA poses)
+    threads: int = 1  # Ceres threads: 1 is deterministic (same input, same output); -1: all cores, results vary a little
     # ---- loop closure ------------------------------------------------------------------------
     loop_closure: bool = True  # needs the enhanced frames (FrameStore)
     loop_min_gap_keyframes: int = 15  # candidates at least this many keyframes apart
     loop_min_inliers: int = 40  # geometrically verified matches needed to accept a loop
-    loop_candidates: int = 3  # best appearance candidates verified per keyframe
-    loop_features: int = 1000  # ORB features per keyframe
+    loop_candidates: int = 2  # best candidates (predicted overlap, else appearance) verified per keyframe (demo: 3 -> 2 same loops, 30 % fewer matchings)
+    loop_features: int = 500  # ORB features per keyframe (1000: matching 4x slower, demo ATE 0.57 -> 0.52 cm)
+    loop_search_radius: float = 1.0  # candidates' camera centres within this many median scene depths (0: no gate) ...
+    loop_drift_fraction: float = 0.05  # ... plus this share of the path walked between them (VO drift)
+    loop_max_view_angle_deg: float = 70.0  # candidates' optical axes at most this far apart
+    loop_min_overlap: float = 0.3  # share of the query's points the current poses put in the candidate's view
+    loop_query_stride: int = 2  # query every n-th keyframe only (neighbours see the same; demo: 18 -> 12 loops, same ATE, -11 % CPU)
+    loop_query_skip: int = 2  # after a loop is accepted at keyframe b, keyframes b+1..b+this are not queried (repeats)
     loop_max_per_keyframe: int = 2  # loops accepted per query keyframe
     loop_pnp_threshold_px: float = 3.0  # RANSAC threshold of the PnP / essential check
     loop_depth_residuals: bool = False  # RGB-D: loop matches' measured depth also as BA residuals (else seed only)
     pgo_sigma_m: float = 0.02  # pose graph: odometry edge std, metres (model units for monocular)
     pgo_sigma_deg: float = 0.5  # pose graph: odometry edge std, degrees
     pgo_loop_sigma_scale: float = 1.0  # loop edges' std relative to odometry edges' (> 1: trust loops less)
+    # ---- safeguard: never worse than VO (refine/safeguard.py) ---------------------------------
+    safeguard: bool = True  # judge the refinement on held-out tracks and step changes; redo without loops / keep VO
+    holdout_fraction: float = 0.05  # share of tracks kept out of BA to judge it (0: no held-out check)
+    holdout_tolerance: float = 0.02  # refined poses may fit the held-out tracks at most this much (relative) worse
+    max_step_change_sigmas: float = 5.0  # a keyframe step may change by at most this many VO sigmas (pgo_sigma_m/deg)
     # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
     incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written
@@ -60,6 +73,18 @@ class RefineConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.depth_min_m < self.depth_max_m:
             raise ValueError(f"need 0 <= depth_min_m < depth_max_m, got {self.depth_min_m}, {self.depth_max_m}")
+        if self.loop_query_stride < 1:
+            raise ValueError(f"loop_query_stride must be >= 1, got {self.loop_query_stride}")
+        if self.loop_query_skip < 0 or not 0 <= self.loop_min_overlap <= 1:
+            raise ValueError("loop_query_skip must be >= 0 and loop_min_overlap in [0, 1]")
+        if not 0 <= self.holdout_fraction < 0.5 or self.holdout_tolerance < 0 or not self.max_step_change_sigmas > 0:
+            raise ValueError("holdout_fraction in [0, 0.5), holdout_tolerance >= 0, max_step_change_sigmas > 0 needed")
+        if self.threads == 0 or self.threads < -1:
+            raise ValueError(f"threads must be >= 1 or -1 (all cores), got {self.threads}")
+        if not self.function_tolerance >= 0 or self.loop_search_radius < 0 or self.loop_drift_fraction < 0:
+            raise ValueError("function_tolerance, loop_search_radius and loop_drift_fraction must be >= 0")
+        if not 0 < self.loop_max_view_angle_deg <= 180:
+            raise ValueError(f"loop_max_view_angle_deg must be in (0, 180], got {self.loop_max_view_angle_deg}")
         if self.max_iterations < 1 or self.ba_rounds < 1:
             raise ValueError("max_iterations and ba_rounds must be >= 1")
         if self.loop_min_gap_keyframes < 2 or self.loop_min_inliers < 8 or self.loop_candidates < 1:

@@ -229,6 +229,8 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
         opts.ba_refine_extra_params = False
         opts.ba_refine_principal_point = False
         opts.min_model_size = 3
+        opts.num_threads = cfg.threads  # 1 (default): the mapper gives the same model every run
+        opts.random_seed = 0
         opts.extract_colors = False  # the database has no image files
         opts.mapper.init_min_tri_angle = 4.0  # keyframes of a walk: short baselines
         recs = pycolmap.incremental_mapping(str(work_dir / "database.db"), str(work_dir), str(work_dir / "models"), opts)

@@ -39,6 +39,7 @@ class Loop:
     uv_b: np.ndarray
     depth_a: np.ndarray  # (n,) depth used at a (metres in the model's scale)
     depth_is_measured: bool = False  # depth_a from the recording's depth images (not the sparse model)
+    grey_a: np.ndarray | None = None  # (n,) grey value at uv_a (the sparse cloud's colours)
 
 
 @dataclass
@@ -46,6 +47,8 @@ class _KfFeatures:
     kps: np.ndarray  # (n, 2)
     desc: np.ndarray | None  # (n, 32) uint8
     glob: np.ndarray  # global descriptor
+    kp_grey: np.ndarray | None = None  # (n,) uint8 grey at the keypoints
+    kp_depth: np.ndarray | None = None  # (n,) depth at the keypoints from the recording (0 = none), when it has depth
 
 
 def _features(grey: np.ndarray, n_features: int) -> _KfFeatures:
@@ -57,21 +60,26 @@ def _features(grey: np.ndarray, n_features: int) -> _KfFeatures:
     small = cv2.resize(cv2.GaussianBlur(grey, (0, 0), 2.0), (40, 30), interpolation=cv2.INTER_AREA).astype(np.float64)
     g = small.ravel() - small.mean()
     g /= np.linalg.norm(g) + 1e-9
-    return _KfFeatures(pts, desc, g)
+    xy = np.clip(np.round(pts).astype(np.int64), 0, [grey.shape[1] - 1, grey.shape[0] - 1]) if len(pts) else pts
+    kp_grey = grey[xy[:, 1], xy[:, 0]] if len(pts) else np.zeros(0, np.uint8)
+    return _KfFeatures(pts, desc, g, kp_grey)
 
 
 def _match(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.8) -> np.ndarray:
-    """Mutual nearest neighbours with Lowe's ratio test: (n, 2) index pairs."""
+    """Nearest neighbours with Lowe's ratio test, at most one per feature of ``d2``: (n, 2) index pairs."""
     import cv2
 
     if d1 is None or d2 is None or len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), np.int64)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     m12 = bf.knnMatch(d1, d2, k=2)
-    m21 = bf.match(d2, d1)
-    back = {m.queryIdx: m.trainIdx for m in m21}
-    out = [(m[0].queryIdx, m[0].trainIdx) for m in m12
-           if len(m) == 2 and m[0].distance < ratio * m[1].distance and back.get(m[0].trainIdx) == m[0].queryIdx]
+    best: dict[int, tuple[float, int]] = {}  # one match per train feature: the closest (cheap stand-in for mutual)
+    for m in m12:
+        if len(m) == 2 and m[0].distance < ratio * m[1].distance:
+            j = m[0].trainIdx
+            if j not in best or m[0].distance < best[j][0]:
+                best[j] = (m[0].distance, m[0].queryIdx)
+    out = sorted((q, j) for j, (_, q) in best.items())
     return np.array(out, np.int64).reshape(-1, 2)
 
 
@@ -134,6 +142,70 @@ class SparseDepth:
         return out
 
 
+def loop_candidate_pairs(
+    kf_world_from_cam: np.ndarray,
+    kf_segment: np.ndarray,
+    min_gap: int,
+    radius: float | None,
+    drift_fraction: float = 0.05,
+    max_view_angle_deg: float = 70.0,
+) -> list[np.ndarray]:
+    """Per keyframe ``b``: the earlier keyframes ``a`` worth an appearance check (sorted).
+
+    ``a`` must be ``min_gap`` keyframes back (or in another VO segment, whose pose says nothing).
+    With ``radius`` (model units), same-segment candidates must also be near where the current
+    poses put them: camera centres within ``radius + drift_fraction * path length from a to b``
+    (drift grows with the walk) and optical axes within ``max_view_angle_deg`` (rotation drifts
+    slowly). That keeps loop detection from matching every keyframe against every other.
+    """
+    T = np.asarray(kf_world_from_cam)
+    K = len(T)
+    C = T[:, :3, 3]
+    Z = T[:, :3, 2]
+    step = np.r_[0.0, np.linalg.norm(np.diff(C, axis=0), axis=1)]
+    step[1:][kf_segment[1:] != kf_segment[:-1]] = 0.0
+    path = np.cumsum(step)
+    cos_max = np.cos(np.radians(max_view_angle_deg))
+    out = []
+    for b in range(K):
+        a = np.arange(b)
+        other = kf_segment[a] != kf_segment[b]
+        far = (b - a >= min_gap) & ~other
+        if radius is not None and np.any(far):
+            d = np.linalg.norm(C[a] - C[b], axis=1)
+            near = d <= radius + drift_fraction * (path[b] - path[a])
+            facing = Z[a] @ Z[b] >= cos_max
+            far &= near & facing
+        out.append(a[far | other])
+    return out
+
+
+def predicted_overlap(intr: Intrinsics, kf_world_from_cam: np.ndarray, b: int, cand: np.ndarray,
+                      points_xyz: np.ndarray, points_kf: list[np.ndarray], max_points: int = 150) -> np.ndarray:
+    """Share of keyframe ``b``'s points that the current poses put inside each candidate's view (len(cand),).
+
+    A point counts when it lies in front of candidate ``a``, projects into its image and is
+    between 0.4x and 2.5x as far from ``a`` as from ``b`` (the scale range ORB matches over).
+    """
+    ids = points_kf[b] if b < len(points_kf) else np.zeros(0, np.int64)
+    if len(ids) == 0 or len(cand) == 0:
+        return np.zeros(len(cand))
+    if len(ids) > max_points:
+        ids = ids[np.linspace(0, len(ids) - 1, max_points).astype(np.int64)]
+    X = points_xyz[ids]
+    cfw_b = invert_pose(kf_world_from_cam[b])
+    zb = X @ cfw_b[2, :3] + cfw_b[2, 3]
+    cfw = invert_pose(kf_world_from_cam[cand])  # (n, 4, 4)
+    pc = np.einsum("nij,pj->npi", cfw[:, :3, :3], X) + cfw[:, None, :3, 3]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intr.fx * pc[..., 0] / z + intr.cx
+        v = intr.fy * pc[..., 1] / z + intr.cy
+        ratio = z / zb[None, :]
+    inside = (z > 1e-6) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height) & (ratio > 0.4) & (ratio < 2.5)
+    return inside.mean(1)
+
+
 def detect_loops(
     intr: Intrinsics,
     kf_frames: np.ndarray,
@@ -144,57 +216,99 @@ def detect_loops(
     cfg: RefineConfig,
     seed: int = 0,
     cache: dict | None = None,
+    scene_depth: float | None = None,
 ) -> list[Loop]:
     """Find and verify revisits (see the module docstring). ``load_grey(frame_index) -> (H, W) uint8 or None``.
 
     ``cache`` (a dict kept by the caller) holds the keyframes' features between calls.
+    ``scene_depth`` (median depth of the scene, model units): gates same-segment candidates to
+    ``cfg.loop_search_radius`` scene depths of the current pose (None: no gate).
     """
     import cv2
 
     K = len(kf_frames)
     cache = {} if cache is None else cache
-    feats: list[_KfFeatures | None] = []
-    for f in kf_frames:
-        f = int(f)
-        if f not in cache:
-            g = load_grey(f)
-            cache[f] = None if g is None else _features(g, cfg.loop_features)
-        feats.append(cache[f])
-    have = np.array([f is not None for f in feats])
-    if have.sum() < 2:
-        log.info("loop closure: no keyframe images, skipped")
+    radius = None if scene_depth is None or cfg.loop_search_radius <= 0 else cfg.loop_search_radius * scene_depth
+    geometric = radius is not None and len(depth_at.points_kf) == K
+    cand_of = loop_candidate_pairs(kf_world_from_cam, kf_segment, cfg.loop_min_gap_keyframes, radius,
+                                   cfg.loop_drift_fraction, cfg.loop_max_view_angle_deg)
+    n_pairs = sum(len(c) for c in cand_of)
+    if n_pairs == 0:
+        log.info("loop closure: no candidate revisits among %d keyframes", K)
         return []
-    G = np.stack([f.glob if f is not None else np.zeros_like(next(x for x in feats if x is not None).glob)
-                  for f in feats])
-    sim = G @ G.T
+    feats: dict[int, _KfFeatures | None] = {}
+
+    def feat(k: int) -> _KfFeatures | None:  # loaded and described on first use
+        if k not in feats:
+            f = int(kf_frames[k])
+            if f not in cache:
+                g = load_grey(f)
+                cache[f] = None if g is None else _features(g, cfg.loop_features)
+                if cache[f] is not None and depth_at.depth_loader is not None and getattr(load_grey, "reads_recording",
+                                                                                            False):
+                    # grey came from the recording: its depth at the keypoints now (one read of the frame)
+                    cache[f].kp_depth = depth_at(k, cache[f].kps)
+                    depth_at._cache.pop(k, None)
+            feats[k] = cache[f]
+        return feats[k]
+
     Kcv = intr.K
     loops: list[Loop] = []
     cv2.setRNGSeed(seed)
+    verified = 0
+    skip_until = -1
     for b in range(K):
-        if not have[b]:
+        cand = cand_of[b]
+        if len(cand) == 0 or b <= skip_until or b % cfg.loop_query_stride:
             continue
-        cand = np.array([a for a in range(K) if have[a] and (b - a >= cfg.loop_min_gap_keyframes
-                                                              or (kf_segment[a] != kf_segment[b] and a < b))])
-        if len(cand) == 0:
+        same = kf_segment[cand] == kf_segment[b]
+        score = np.zeros(len(cand))
+        keep = np.ones(len(cand), bool)
+        if geometric and np.any(same):
+            # same segment: the overlap the current poses predict decides (appearance is checked below)
+            ov = predicted_overlap(intr, kf_world_from_cam, b, cand[same], depth_at.points_xyz, depth_at.points_kf)
+            keep[same] = ov >= cfg.loop_min_overlap
+            score[same] = 2.0 + ov
+        if not np.any(keep):
             continue
-        # similarity threshold relative to the keyframe's recent neighbours (what "looks alike" means here)
-        near = [a for a in range(max(0, b - 3), b) if have[a]]
-        ref = float(np.median(sim[b, near])) if near else 0.0
-        best = cand[np.argsort(-sim[b, cand])[: cfg.loop_candidates]]
+        fb = feat(b)
+        if fb is None:
+            continue
+        appearance = ~same | (not geometric)
+        ref = 0.0
+        if np.any(appearance & keep):  # appearance only: thumbnail similarity, relative to the recent neighbours
+            near = [feat(a) for a in range(max(0, b - 3), b)]
+            near = [x for x in near if x is not None]
+            ref = float(np.median([fb.glob @ x.glob for x in near])) if near else 0.0
+            for i in np.nonzero(appearance & keep)[0]:
+                fa = feat(int(cand[i]))
+                score[i] = -1.0 if fa is None else float(fb.glob @ fa.glob)
+        order = np.nonzero(keep)[0]
+        order = order[np.argsort(-score[order], kind="stable")][: cfg.loop_candidates]
         accepted = 0
-        for a in best:
-            if sim[b, a] < 0.5 * ref:
+        for i in order:
+            a = int(cand[i])
+            fa = feat(a)
+            if fa is None:
+                continue
+            similarity = float(fb.glob @ fa.glob)
+            if appearance[i] and similarity < 0.5 * ref:
                 continue
             key = ("matches", int(kf_frames[a]), int(kf_frames[b]))
             if key not in cache:
-                cache[key] = _match(feats[a].desc, feats[b].desc)
-            loop = _verify(intr, Kcv, int(a), b, feats[a], feats[b], depth_at, cfg, float(sim[b, a]), cache[key])
+                cache[key] = _match(fa.desc, fb.desc)
+            verified += 1
+            loop = _verify(intr, Kcv, a, b, fa, fb, depth_at, cfg, similarity, cache[key])
             if loop is not None:
                 loops.append(loop)
                 accepted += 1
                 if accepted >= cfg.loop_max_per_keyframe:
                     break
-    log.info("loop closure: %d verified loops among %d keyframes", len(loops), K)
+        if accepted:
+            skip_until = b + cfg.loop_query_skip
+    n_desc = sum(x is not None for x in feats.values())
+    log.info("loop closure: %d verified loops among %d keyframes (%d candidate pairs near in pose, %d keyframes "
+             "described, %d pairs matched)", len(loops), K, n_pairs, n_desc, verified)
     return loops
 
 
@@ -210,7 +324,10 @@ def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: Re
         return None
     keep = mask.ravel().astype(bool)
     pa, pb = pa[keep], pb[keep]
-    da = depth_at(a, pa)
+    if fa.kp_depth is None and depth_at.depth_loader is not None:
+        fa.kp_depth = depth_at(a, fa.kps)  # once per keyframe, only for those that get this far
+        depth_at._cache.pop(a, None)
+    da = fa.kp_depth[m[:, 0]][keep] if fa.kp_depth is not None else depth_at(a, pa)
     ok = (da > cfg.depth_min_m) & (da < cfg.depth_max_m)
     if ok.sum() < cfg.loop_min_inliers:
         return None
@@ -226,7 +343,8 @@ def _verify(intr, Kcv, a, b, fa: _KfFeatures, fb: _KfFeatures, depth_at, cfg: Re
     b_from_a[:3, :3] = cv2.Rodrigues(rvec)[0]
     b_from_a[:3, 3] = tvec.ravel()
     idx = np.nonzero(ok)[0][inl]
-    return Loop(a, b, int(len(inl)), similarity, invert_pose(b_from_a), pa[idx], pb[idx], da[idx])
+    ga = fa.kp_grey[m[:, 0]][keep][idx] if fa.kp_grey is not None else None
+    return Loop(a, b, int(len(inl)), similarity, invert_pose(b_from_a), pa[idx], pb[idx], da[idx], grey_a=ga)
 
 
 # --------------------------------------------------------------------------------------------
@@ -356,5 +474,5 @@ def loop_edges_consistent(loops: list[Loop], kf_world_from_cam: np.ndarray, max_
     return out
 
 
-__all__ = ["Loop", "SparseDepth", "detect_loops", "optimise_pose_graph", "odometry_edges", "loop_edges_consistent",
+__all__ = ["Loop", "SparseDepth", "detect_loops", "loop_candidate_pairs", "optimise_pose_graph", "odometry_edges", "loop_edges_consistent",
            "loop_scale"]

@@ -6,14 +6,21 @@ Steps (each logged and counted in ``stats.json``):
 2. several VO segments (or ``incremental: always``): merge them into one frame
    (:mod:`.incremental`: loop matches across segments place a segment rigidly; pycolmap's
    incremental mapper on a database of KLT + loop matches for what loops do not connect);
-3. build the reconstruction (:mod:`.colmap`) and bundle-adjust it: RGB-D with depth as virtual
-   stereo residuals (metric scale; ``rgbd_scale: priors`` uses pose priors at the VO positions);
-4. loop closure (:mod:`.loops`): verified revisits -> pose graph -> rebuild with the loop matches
-   as shared tracks -> bundle adjustment again;
+3. loop closure on the VO poses (:mod:`.loops`): candidates near in pose (and predicted to see the
+   same points), verified revisits -> pose graph;
+4. one reconstruction (:mod:`.colmap`) from the (pose-graph) poses with the loop matches as shared
+   tracks, bundle-adjusted: RGB-D with depth as virtual stereo residuals (metric scale;
+   ``rgbd_scale: priors`` uses pose priors at the VO positions). ``ba_before_loops`` adds a BA
+   before the loop search (the old two-BA flow);
+4b. safeguard (:mod:`.safeguard`): held-out tracks and step changes judge the result against the
+   VO; failing with loops -> redone without them; failing without -> the VO poses are kept;
 5. every frame with a VO pose is re-anchored to its neighbouring keyframes (relative VO motion from
    the keyframe before and after, blended by time), so the TSDF uses every frame;
-6. write ``sparse/{cameras,images,points3D}.bin``, ``sparse.ply``, ``trajectory.tum``,
-   ``loops.txt``, ``stats.json``.
+6. write ``sparse/{cameras,images,points3D}.bin``, ``sparse.ply`` (grey sampled at the
+   observations), ``trajectory.tum``, ``loops.txt``, ``stats.json``.
+
+Deterministic by default (``threads: 1``, fixed RANSAC seeds, stable orderings): the same track
+folder gives the same poses, bit for bit.
 """
 
 from __future__ import annotations
@@ -29,10 +36,11 @@ import numpy as np
 
 from ..errors import StageError
 from ..geometry import Trajectory, invert_pose
-from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, keyframe_poses, mean_reprojection_error,
-                     virtual_baseline_m)
+from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, initialise_points, keyframe_poses,
+                     mean_reprojection_error, virtual_baseline_m)
 from .config import RefineConfig
 from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
+from .safeguard import holdout_mask, judge
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
@@ -56,6 +64,30 @@ def _points_per_kf(rec, K: int) -> tuple[np.ndarray, list[np.ndarray]]:
     return xyz, [np.array(sorted(set(v)), np.int64) for v in per]
 
 
+def _initial_points_per_kf(data: TrackData, kf_poses: np.ndarray, cfg: RefineConfig):
+    """Points of the tracks at the given poses (no BA; as :func:`_points_per_kf` returns them)."""
+    pts, _ = initialise_points(data.intrinsics, kf_poses, data.obs_kf, data.obs_track, data.obs_uv, data.obs_depth_m,
+                               cfg)
+    xyz = np.array([X for X, _ in pts.values()]).reshape(-1, 3)
+    per = [[] for _ in range(data.num_keyframes)]
+    for i, (_, idx) in enumerate(pts.values()):
+        for k in data.obs_kf[idx]:
+            per[int(k)].append(i)
+    return xyz, [np.array(sorted(set(v)), np.int64) for v in per]
+
+
+def _scene_depth(kf_poses: np.ndarray, xyz: np.ndarray, per_kf: list[np.ndarray]) -> float | None:
+    """Median depth of the points in the keyframes that see them (model units), None without points."""
+    z = []
+    for k, ids in enumerate(per_kf):
+        if len(ids):
+            cfw = invert_pose(kf_poses[k])
+            z.append(xyz[ids] @ cfw[2, :3] + cfw[2, 3])
+    z = np.concatenate(z) if z else np.zeros(0)
+    z = z[z > 0]
+    return float(np.median(z)) if len(z) else None
+
+
 class _Model:
     """Builds and bundle-adjusts the reconstruction for given keyframe poses (+ loop tracks)."""
 
@@ -66,14 +98,94 @@ class _Model:
         self.baseline = (virtual_baseline_m(data.intrinsics, data.obs_depth_m, cfg)
                          if self.rgbd and cfg.rgbd_scale in ("depth", "both") else None)
         self.use_priors = self.rgbd and (cfg.rgbd_scale in ("priors", "both") or self.baseline is None)
+        self.obs_grey = np.full(len(data.obs_kf), np.nan)  # grey at each observation, filled as keyframes are loaded
+        held = holdout_mask(data.obs_track, cfg.holdout_fraction) if cfg.safeguard else np.zeros(len(data.obs_kf), bool)
+        if held.all():
+            held[:] = False
+        self.train = np.nonzero(~held)[0]  # observations bundle adjustment sees
+        self.held = np.nonzero(held)[0]  # the safeguard's held-out tracks
+
+    def held_out(self):
+        """(obs_kf, obs_track, obs_uv, obs_depth_m) of the held-out tracks, or None."""
+        if len(self.held) == 0:
+            return None
+        d, h = self.data, self.held
+        return d.obs_kf[h], d.obs_track[h], d.obs_uv[h], d.obs_depth_m[h]
+        self.last_obs = None  # (obs_kf, point2D index, grey) of the last build
+
+    def sampling_loader(self, load_grey):
+        """``load_grey`` that also samples the grey value at the loaded keyframe's observations (for colours)."""
+        if load_grey is None:
+            return None
+        d = self.data
+        kf_of = {int(f): k for k, f in enumerate(d.kf_frames)}
+        order = np.argsort(d.obs_kf, kind="stable")
+        bounds = np.searchsorted(d.obs_kf[order], np.arange(d.num_keyframes + 1))
+
+        def load(f: int):
+            g = load_grey(f)
+            k = kf_of.get(int(f))
+            if g is not None and k is not None:
+                m = order[bounds[k]:bounds[k + 1]]
+                xy = np.round(d.obs_uv[m]).astype(np.int64)
+                xy[:, 0] = np.clip(xy[:, 0], 0, g.shape[1] - 1)
+                xy[:, 1] = np.clip(xy[:, 1], 0, g.shape[0] - 1)
+                self.obs_grey[m] = g[xy[:, 1], xy[:, 0]]
+            return g
+
+        load.reads_recording = getattr(load_grey, "reads_recording", False)
+        return load
+
+    def colour_points(self, rec, load_grey) -> int:
+        """Grey colours of ``rec``'s points: the mean over the observations sampled when keyframes were loaded;
+        keyframes are loaded for the points that have none yet (those covering most of them first)."""
+        if self.last_obs is None:
+            return 0
+        obs_kf, p2d, grey = self.last_obs
+        n0 = len(self.train)
+        grey = grey.copy()
+        grey[:n0] = np.where(np.isnan(grey[:n0]), self.obs_grey[self.train], grey[:n0])
+        if load_grey is not None:
+            scale = int(p2d.max()) + 1 if len(p2d) else 1
+            lut = dict(zip(((obs_kf + 1) * scale + p2d).tolist(), range(len(p2d))))
+            bare = []  # per point without a sampled observation: the keyframes that see it
+            for pid in rec.point3D_ids():
+                els = [lut.get(e.image_id * scale + e.point2D_idx) for e in rec.point3D(pid).track.elements]
+                els = [m for m in els if m is not None]
+                if els and not np.any(np.isfinite(grey[els])):
+                    bare.append({int(obs_kf[m]) for m in els if obs_kf[m] < self.data.num_keyframes})
+            while bare:
+                counts: dict[int, int] = {}
+                for kfs in bare:
+                    for k in kfs:
+                        counts[k] = counts.get(k, 0) + 1
+                if not counts:
+                    break
+                k = min(counts, key=lambda x: (-counts[x], x))
+                load_grey(int(self.data.kf_frames[k]))
+                bare = [kfs for kfs in bare if k not in kfs]
+            grey[:n0] = np.where(np.isnan(grey[:n0]), self.obs_grey[self.train], grey[:n0])
+        value = {(int(k) + 1, int(j)): g for k, j, g in zip(obs_kf, p2d, grey) if np.isfinite(g)}
+        n = 0
+        for pid in rec.point3D_ids():
+            p = rec.point3D(pid)
+            v = [value[(e.image_id, e.point2D_idx)] for e in p.track.elements if (e.image_id, e.point2D_idx) in value]
+            if v:
+                g = int(round(float(np.mean(v))))
+                p.color = np.array([g, g, g], np.uint8)
+                n += 1
+        return n
 
     def run(self, kf_poses: np.ndarray, loops=(), priors: np.ndarray | None = None):
         d = self.data
-        obs_kf, obs_track, obs_uv, obs_depth = d.obs_kf, d.obs_track, d.obs_uv, d.obs_depth_m
+        tr = self.train
+        obs_kf, obs_track, obs_uv, obs_depth = d.obs_kf[tr], d.obs_track[tr], d.obs_uv[tr], d.obs_depth_m[tr]
+        grey = self.obs_grey[tr]
         residual = None
         if loops:
-            nxt = int(obs_track.max()) + 1 if len(obs_track) else 0
+            nxt = int(d.obs_track.max()) + 1 if len(d.obs_track) else 0
             ek, et, eu, ed, er = [obs_kf], [obs_track], [obs_uv], [obs_depth], [np.ones(len(obs_kf), bool)]
+            eg = [grey]
             for lp in loops:
                 n = len(lp.uv_a)
                 ids = np.arange(nxt, nxt + n)
@@ -84,12 +196,16 @@ class _Model:
                 eu += [lp.uv_a, lp.uv_b]
                 ed += [lp.depth_a, np.zeros(n)]
                 er += [np.full(n, bool(lp.depth_is_measured and self.cfg.loop_depth_residuals)), np.zeros(n, bool)]
+                ga = np.full(n, np.nan) if lp.grey_a is None else np.asarray(lp.grey_a, np.float64)
+                eg += [ga, np.full(n, np.nan)]
             obs_kf, obs_track, obs_uv, obs_depth = (np.concatenate(ek), np.concatenate(et), np.concatenate(eu),
                                                     np.concatenate(ed))
             residual = np.concatenate(er)
-        rec, _, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, obs_kf, obs_track, obs_uv, obs_depth,
-                                          self.cfg, image_names=_image_names(d), baseline_m=self.baseline,
-                                          obs_depth_residual=residual)
+            grey = np.concatenate(eg)
+        rec, p2d, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, obs_kf, obs_track, obs_uv, obs_depth,
+                                            self.cfg, image_names=_image_names(d), baseline_m=self.baseline,
+                                            obs_depth_residual=residual)
+        self.last_obs = (obs_kf, p2d, grey)
         pri = None
         if self.use_priors:
             src = kf_poses if priors is None else priors
@@ -139,17 +255,12 @@ def _reanchor(data: TrackData, kf_refined: np.ndarray) -> Trajectory:
     return Trajectory(np.array(out_t), np.array(out_T).reshape(-1, 4, 4))
 
 
-def _write_model(rec, out_dir: Path, frames) -> None:
+def _write_model(rec, out_dir: Path) -> None:
     sparse = out_dir / "sparse"
     tmp = out_dir / f".sparse.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    if frames is not None:
-        try:
-            rec.extract_colors_for_all_images(str(frames.root))
-        except Exception as e:  # colours are cosmetic
-            log.debug("no colours for the sparse cloud: %s", e)
     rec.write(str(tmp))
     if sparse.exists():
         shutil.rmtree(sparse)
@@ -194,7 +305,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     # ---- 2. segments ---------------------------------------------------------------------------
     n_seg = len(data.segments)
     want_merge = cfg.enabled and (cfg.incremental == "always" or (cfg.incremental == "auto" and n_seg > 1))
-    load_grey = _grey_loader(frames, seq, data)
+    load_grey = model.sampling_loader(_grey_loader(frames, seq, data))
     feat_cache: dict = {}  # keyframe ORB features, shared by segment merging and loop closure
     if want_merge:
         from .incremental import merge_segments
@@ -207,23 +318,28 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
         loops_all += seg_loops
         timings["merge_s"] = round(time.perf_counter() - t, 3)
 
+    kf_vo = kf_poses.copy()  # what the refinement must not be worse than (VO, segments merged)
+    seg_links = list(loops_all)
     if not cfg.enabled:
         rec, st, _ = _build_only(model, kf_poses)
         ba = {"reproj_before_px": mean_reprojection_error(rec), "reproj_after_px": mean_reprojection_error(rec)}
     else:
-        # ---- 3. bundle adjustment --------------------------------------------------------------
-        t = time.perf_counter()
-        rec, st, ba = model.run(kf_poses, loops_all)
-        kf_poses = keyframe_poses(rec, K, kf_poses)
-        timings["ba_s"] = round(time.perf_counter() - t, 3)
-        stats["reproj_vo_px"] = ba["reproj_before_px"]
-        # ---- 4. loop closure -------------------------------------------------------------------
-        if cfg.loop_closure and load_grey is not None:
+        want_loops = cfg.loop_closure and load_grey is not None
+        rec = None
+        ba = None
+        if cfg.ba_before_loops or not want_loops:
+            # ---- 3. bundle adjustment at the VO (merged) poses -----------------------------------
             t = time.perf_counter()
-            xyz, per_kf = _points_per_kf(rec, K)
+            rec, st, ba = model.run(kf_poses, loops_all)
+            kf_poses = keyframe_poses(rec, K, kf_poses)
+            timings["ba_s"] = round(time.perf_counter() - t, 3)
+        # ---- 4. loop closure -> pose graph -> one bundle adjustment -------------------------------
+        if want_loops:
+            t = time.perf_counter()
+            xyz, per_kf = _points_per_kf(rec, K) if rec is not None else _initial_points_per_kf(data, kf_poses, cfg)
             depth_at = SparseDepth(data.intrinsics, kf_poses, xyz, per_kf, depth_loader=depth_loader)
             found = detect_loops(data.intrinsics, data.kf_frames, data.kf_segment, kf_poses, load_grey, depth_at, cfg,
-                                 cache=feat_cache)
+                                 cache=feat_cache, scene_depth=_scene_depth(kf_poses, xyz, per_kf))
             measured = depth_loader is not None
             for lp in found:
                 lp.depth_is_measured = measured
@@ -231,6 +347,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             fresh = {(lp.kf_a, lp.kf_b) for lp in found}
             found += [lp for lp in loops_all if (lp.kf_a, lp.kf_b) not in fresh]  # segment links found earlier
             timings["loop_detect_s"] = round(time.perf_counter() - t, 3)
+            kf_start = kf_poses
             if found:
                 t = time.perf_counter()
                 mono = data.mode == "mono"
@@ -240,15 +357,29 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                     if mono:  # the scale drift between the loop's ends
                         Z[:3, :3] *= loop_scale(lp, data.intrinsics, depth_at)
                     edges.append((lp.kf_a, lp.kf_b, Z))
-                kf_pgo = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges, sim3=mono,
-                                             sigma_rot_deg=cfg.pgo_sigma_deg, sigma_trans_m=cfg.pgo_sigma_m,
-                                             loop_sigma_scale=cfg.pgo_loop_sigma_scale)
-                rec, st, ba2 = model.run(kf_pgo, found)
-                kf_poses = keyframe_poses(rec, K, kf_pgo)
-                ba["loop_ba"] = ba2
-                ba["reproj_after_px"] = ba2["reproj_after_px"]
-                timings["loop_ba_s"] = round(time.perf_counter() - t, 3)
+                kf_start = optimise_pose_graph(kf_poses, odometry_edges(kf_poses, data.kf_segment), edges, sim3=mono,
+                                               sigma_rot_deg=cfg.pgo_sigma_deg, sigma_trans_m=cfg.pgo_sigma_m,
+                                               loop_sigma_scale=cfg.pgo_loop_sigma_scale)
+                timings["pose_graph_s"] = round(time.perf_counter() - t, 3)
+            if found or rec is None:
+                t = time.perf_counter()
+                rec, st, ba2 = model.run(kf_start, found)
+                kf_poses = keyframe_poses(rec, K, kf_start)
+                if ba is None:
+                    ba = ba2
+                else:
+                    ba["loop_ba"] = ba2
+                    ba["reproj_after_px"] = ba2["reproj_after_px"]
+                timings["loop_ba_s" if found else "ba_s"] = round(time.perf_counter() - t, 3)
             loops_all = found
+        stats["reproj_vo_px"] = ba["reproj_before_px"]
+        # ---- 4b. safeguard: never worse than VO ----------------------------------------------------
+        if cfg.safeguard:
+            t = time.perf_counter()
+            rec, st, ba, kf_poses, loops_all, guard = _safeguard(cfg, model, data, kf_vo, kf_poses, rec, st, ba,
+                                                                 loops_all, seg_links)
+            stats["safeguard"] = guard
+            timings["safeguard_s"] = round(time.perf_counter() - t, 3)
         stats["loops_found"] = len(loops_all)
     model_out = export_model(rec, K)
     stats.update({"points": int(model_out.num_points3D()), "observations": int(model_out.compute_num_observations()),
@@ -263,7 +394,11 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     if len(traj) == 0:
         raise StageError(f"{track_dir}: no frame could be re-anchored to a keyframe")
     # ---- 6. files ------------------------------------------------------------------------------
-    _write_model(model_out, out_dir, frames)
+    t = time.perf_counter()
+    stats["points_coloured"] = model.colour_points(model_out, load_grey) if frames is not None or seq is not None else 0
+    timings["colour_s"] = round(time.perf_counter() - t, 3)
+    _last_frame.clear()
+    _write_model(model_out, out_dir)
     traj.write_tum(out_dir / "trajectory.tum", header="refined by lowlight-mapper refine (pycolmap bundle adjustment)")
     lines = ["# kf_a kf_b frame_a frame_b inliers similarity  (keyframe indices into tracks.npz)"]
     for lp in loops_all:
@@ -274,11 +409,13 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     timings["total_s"] = round(time.perf_counter() - t0, 3)
     stats["time"] = timings
     _write_text(out_dir / "stats.json", json.dumps(stats, indent=2, default=_json) + "\n")
-    log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, %.1f s", K, stats["points"],
-             stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"], timings["total_s"])
+    log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, safeguard %s, %.1f s", K,
+             stats["points"], stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"],
+             stats.get("safeguard", {}).get("decision", "off"), timings["total_s"])
     return {"keyframes": K, "frames": len(traj), "points": stats["points"], "loops_found": stats["loops_found"],
             "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
             "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
+            "safeguard": stats.get("safeguard", {}).get("decision", "off"),
             "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
                       "loops.txt", "stats.json"]}
 
@@ -367,10 +504,51 @@ def _json(o):
     return str(o)
 
 
+def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_poses, rec, st, ba, loops, seg_links):
+    """Judge the refinement against the VO (see :mod:`.safeguard`); redo without loops, else keep the VO poses."""
+    held = model.held_out()
+    verdict = judge(cfg, data.intrinsics, kf_vo, kf_poses, data.kf_segment, held, intr_refined=_camera_of(rec, data))
+    guard = {"decision": "accepted", "checks": [verdict]}
+    if verdict["ok"]:
+        log.info("safeguard: refinement accepted (held-out tracks %.3f -> %.3f px, largest step change %.3f m)",
+                 verdict.get("holdout_vo_px", float("nan")), verdict.get("holdout_refined_px", float("nan")),
+                 verdict.get("step_change_max_m", float("nan")))
+        return rec, st, ba, kf_poses, loops, guard
+    log.warning("safeguard: refinement rejected: %s", "; ".join(verdict["reasons"]))
+    fresh = [lp for lp in loops if all(lp is not s for s in seg_links)]
+    if fresh:  # the loops bent it: bundle-adjust the VO poses with the segment links only
+        rec2, st2, ba2 = model.run(kf_vo, seg_links)
+        kf2 = keyframe_poses(rec2, data.num_keyframes, kf_vo)
+        v2 = judge(cfg, data.intrinsics, kf_vo, kf2, data.kf_segment, held, intr_refined=_camera_of(rec2, data))
+        guard["checks"].append(v2)
+        if v2["ok"]:
+            log.warning("safeguard: kept the bundle adjustment without the %d loop(s)", len(fresh))
+            guard["decision"] = "loops_rejected"
+            guard["loops_rejected"] = len(fresh)
+            ba2["rejected_loop_ba"] = {k: v for k, v in ba.items() if k != "loop_ba"}
+            return rec2, st2, ba2, kf2, list(seg_links), guard
+    log.warning("safeguard: keeping the VO poses (the model holds the VO poses and their triangulated tracks)")
+    guard["decision"] = "vo_kept"
+    rec3, st3, _ = _build_only(model, kf_vo)
+    ba3 = {"reproj_before_px": ba["reproj_before_px"], "reproj_after_px": mean_reprojection_error(rec3),
+           "rejected": {k: v for k, v in ba.items() if k != "loop_ba"}}
+    return rec3, st3, ba3, kf_vo.copy(), list(seg_links), guard
+
+
+def _camera_of(rec, data: TrackData):
+    """The model's camera 1 as Intrinsics (fx, fy change with ``refine_intrinsics``)."""
+    from ..geometry import Intrinsics
+
+    fx, fy, cx, cy = [float(v) for v in rec.camera(1).params[:4]]
+    return Intrinsics(data.intrinsics.width, data.intrinsics.height, fx, fy, cx, cy)
+
+
 def _build_only(model: _Model, kf_poses):
     d = model.data
-    rec, _, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, d.obs_kf, d.obs_track, d.obs_uv,
-                                      d.obs_depth_m, model.cfg, image_names=_image_names(d))
+    tr = model.train
+    rec, p2d, st = build_reconstruction(d.intrinsics, d.kf_frames, kf_poses, d.obs_kf[tr], d.obs_track[tr], d.obs_uv[tr],
+                                        d.obs_depth_m[tr], model.cfg, image_names=_image_names(d))
+    model.last_obs = (d.obs_kf[tr], p2d, model.obs_grey[tr])
     return rec, st, None
 
 
@@ -386,15 +564,31 @@ def _grey_loader(frames, seq=None, data: TrackData | None = None):
     intr = data.intrinsics if data is not None else None
 
     def load_seq(f: int):
-        try:
-            g = seq[int(f)].grey_u8
-        except (IndexError, TypeError):
+        fr = _read_frame(seq, f)
+        g = None if fr is None else fr.grey_u8
+        if g is None:
             return None
         if intr is not None and g is not None and g.shape != (intr.height, intr.width):
             return None
         return g
 
+    load_seq.reads_recording = True
     return load_seq
+
+
+_last_frame: dict = {}  # one frame of one sequence: grey and depth of a keyframe are read once, not twice
+
+
+def _read_frame(seq, f: int):
+    key = (id(seq), int(f))
+    if _last_frame.get("key") != key:
+        try:
+            fr = seq[int(f)]
+        except (IndexError, TypeError):
+            return None
+        _last_frame.clear()
+        _last_frame.update(key=key, frame=fr)
+    return _last_frame["frame"]
 
 
 def _depth_loader(seq, data: TrackData):
@@ -403,9 +597,8 @@ def _depth_loader(seq, data: TrackData):
     intr = data.intrinsics
 
     def load(k: int):
-        try:
-            fr = seq[int(data.kf_frames[k])]
-        except (IndexError, TypeError):
+        fr = _read_frame(seq, int(data.kf_frames[k]))
+        if fr is None:
             return None
         d = fr.depth_m
         if d is None or d.shape != (intr.height, intr.width):

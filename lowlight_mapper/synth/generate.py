@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..geometry import Trajectory
 from .path import PathConfig, robot_poses
-from .render import CameraModel, DepthNoise, Renderer, d435_intrinsics
+from .render import CameraModel, DepthNoise, Renderer, d435_intrinsics, default_lightmap_cache
 from .site import SiteConfig, make_site
 
 log = logging.getLogger(__name__)
@@ -63,7 +63,8 @@ def render_frames(renderer: Renderer, timestamps: np.ndarray, poses: np.ndarray,
 def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = "bag", width: int = 640,
              height: int = 480, moved_wall_offset_m: float = 0.0, site: SiteConfig | None = None,
              path: PathConfig | None = None, camera: CameraModel | None = None, depth_noise: DepthNoise | None = None,
-             overwrite: bool = False, workers: int | None = None, shadow_size: int = 512) -> Path:
+             overwrite: bool = False, workers: int | None = None, shadow_size: int = 512,
+             lightmap_cache: bool = True) -> Path:
     """Render a recording of the synthetic site and write it with its ground truth.
 
     Writes ``out_path`` (``.bag`` for ``fmt="bag"``, a folder for ``tum``) via
@@ -83,6 +84,9 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
         workers: frames rendered at once (default: CPU threads, at most 4).
         shadow_size: light-map resolution: texels of 20.48 m / shadow_size (512: 4 cm) for the baked
             lamp light and shadows (0 = no shadows, lamps unshadowed at 128: 16 cm texels).
+        lightmap_cache: keep the baked light maps in :func:`~.render.default_lightmap_cache` (a
+            second recording of the same site skips the bake; ``LOWLIGHT_MAPPER_CACHE=off`` or
+            False disables it).
 
     Returns:
         The path written.
@@ -106,10 +110,12 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
     pcfg = path or PathConfig()
     K = d435_intrinsics(width, height)
     t0 = time.perf_counter()
-    renderer = Renderer(s, K, camera, depth_noise, shadows=shadow_size > 0, shadow_size=shadow_size or 128)
+    renderer = Renderer(s, K, camera, depth_noise, shadows=shadow_size > 0, shadow_size=shadow_size or 128,
+                        lightmap_cache=default_lightmap_cache() if lightmap_cache else None)
     ts, poses, speed = robot_poses(s.loop_xy, frames, pcfg, seed=seed)
-    log.info("site seed %d: %d triangles, %d lamps; path %.1f m at %.2f m/s; setup %.1f s", seed,
-             len(s.triangles), len(s.lamps), speed * frames / pcfg.rate_hz, speed, time.perf_counter() - t0)
+    t_setup = time.perf_counter() - t0
+    log.info("site seed %d: %d triangles, %d lamps; path %.1f m at %.2f m/s; setup %.1f s (%s renderer)", seed,
+             len(s.triangles), len(s.lamps), speed * frames / pcfg.rate_hz, speed, t_setup, renderer.backend)
     if workers is None:
         workers = int(os.environ.get("LOWLIGHT_MAPPER_THREADS", 0)) or min(os.cpu_count() or 1, 4)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -131,6 +137,7 @@ def generate(out_path: str | Path, frames: int = 300, seed: int = 0, fmt: str = 
                                                                                        moved_wall_offset_m=moved_wall_offset_m))),
         "path": _plain(asdict(pcfg)), "camera": _plain(asdict(renderer.camera)), "depth_noise": _plain(asdict(renderer.depth_noise)),
         "lamps": [_plain(asdict(lp)) for lp in s.lamps], "moved_wall_box": s.moved_wall_box,
+        "renderer": {"backend": renderer.backend, "workers": workers, "setup_s": round(t_setup, 2)},
         "seconds": round(dt, 2), "frames_per_s": round(frames / dt, 2) if dt > 0 else None,
     }
     side = (written / "synth.json") if written.is_dir() else written.with_name(written.stem + ".synth.json")

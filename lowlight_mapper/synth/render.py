@@ -1,11 +1,16 @@
-"""Ray-cast rendering of the site: colour through the low-light camera model, RealSense-like depth.
+"""Rendering of the site: colour through the low-light camera model, RealSense-like depth.
 
-One primary ray per pixel (Open3D ``RaycastingScene``, Embree) gives the hit triangle and the
-distance. Colour: albedo from the procedural texture atlas (mip-mapped, bilinear), Lambertian
-shading by the work lamps (inverse-square, spot cones, smooth range cut-off, optional 100 Hz
-flicker) plus weak ambient, a slight optical blur, then the sensor of :mod:`.darken` (shot and
-read noise in electrons, sRGB response, 8 bits). Ray directions are ``R @ (x, y, 1)`` so the ray
-parameter at the hit is the camera z (metric depth) directly.
+Primary visibility gives each pixel's triangle and its distance: with numba (the default
+backend) a compiled z-buffer rasteriser whose depth is the exact intersection of the pixel's ray
+with the triangle's plane (:mod:`.kernels`; shading, sensor and depth errors are compiled too,
+~25 CPU-ms per 640x480 frame), else one primary ray per pixel with Open3D's ``RaycastingScene``
+(Embree) and vectorised numpy (``backend="numpy"``, the reference path, ~140 CPU-ms). Both
+give the same images up to the noise realisation (``tests/test_synth_kernels.py``). Colour:
+albedo from the procedural texture atlas (mip-mapped, bilinear), Lambertian shading by the work
+lamps (inverse-square, spot cones, smooth range cut-off, optional 100 Hz flicker) plus weak
+ambient, a slight optical blur, then the sensor of :mod:`.darken` (shot and read noise in
+electrons, sRGB response, 8 bits). Ray directions are ``R @ (x, y, 1)`` so the ray parameter at
+the hit is the camera z (metric depth) directly.
 
 The lamps are static, so their light is baked once per site into light maps (one rectangle of
 ``lightmap_texel_m`` texels per planar face, 4 cm by default, irradiance of every lamp on both
@@ -28,7 +33,9 @@ min-Z at 640x480), at grazing angles (> 78 deg between ray and normal), at depth
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +45,21 @@ from .site import Site
 from .textures import TextureAtlas
 
 log = logging.getLogger(__name__)
+
+_BAKE_VERSION = 1  # bump when the bake's arithmetic changes (invalidates cached light maps)
+_CACHE_KEEP = 8  # cached light maps kept (newest)
+
+
+def default_lightmap_cache() -> Path | None:
+    """Light-map cache folder: ``$LOWLIGHT_MAPPER_CACHE/lightmaps`` or ``~/.cache/lowlight_mapper/lightmaps``
+    (``$XDG_CACHE_HOME`` honoured); None when ``LOWLIGHT_MAPPER_CACHE`` is ``0``, ``off`` or ``none``."""
+    import os
+
+    env = os.environ.get("LOWLIGHT_MAPPER_CACHE")
+    if env is not None and env.strip().lower() in ("0", "off", "none", "no", "false", ""):
+        return None
+    root = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lowlight_mapper"
+    return root / "lightmaps"
 
 
 def d435_intrinsics(width: int = 640, height: int = 480) -> Intrinsics:
@@ -77,26 +99,58 @@ class CameraModel:
     sky: float = 0.0015  # radiance of what is seen through the openings (night outside)
 
 
+def _prepared_atlas(atlas: TextureAtlas | None, seed: int, size: int) -> TextureAtlas:
+    """The site's texture atlas (built unless given), unpacked and padded for the per-pixel lookups."""
+    atlas = atlas or TextureAtlas.build(seed, size=size)
+    atlas.atlas_f32
+    atlas.padded
+    atlas.padded_u8
+    return atlas
+
+
+def _stream_key(rng: np.random.Generator) -> int:
+    """A 64-bit key for the compiled noise streams, drawn from the frame's generator."""
+    return int(rng.integers(0, 2**63, dtype=np.int64))
+
+
 class Renderer:
     """Renders colour and depth of a :class:`~.site.Site` from ``world_from_cam`` poses."""
 
     def __init__(self, site: Site, intrinsics: Intrinsics | None = None, camera: CameraModel | None = None,
                  depth_noise: DepthNoise | None = None, atlas: TextureAtlas | None = None, shadows: bool = True,
-                 shadow_size: int = 512):
-        import open3d as o3d
+                 shadow_size: int = 512, backend: str = "auto", lightmap_cache: str | Path | None = None):
+        """``backend``: ``numba`` (compiled kernels, :mod:`.kernels`), ``numpy`` (the reference path:
+        Embree primary rays and vectorised numpy) or ``auto`` (numba when it imports, unless the
+        environment variable ``LOWLIGHT_MAPPER_RENDERER`` names one).
+        ``lightmap_cache``: a folder where baked light maps are kept, keyed by a hash of everything
+        the bake depends on (geometry, lamps, texel size, shadows, bake version); None = always bake
+        (see :func:`default_lightmap_cache`)."""
+        if backend not in ("auto", "numba", "numpy"):
+            raise ValueError(f"backend must be auto, numba or numpy, got {backend!r}")
+        from concurrent.futures import ThreadPoolExecutor
 
+        # the texture atlas (FFT noise, mip-maps) is built in a second thread while open3d loads
+        # and the light maps bake (Embree and the compiled kernels release the GIL)
+        pool = ThreadPoolExecutor(max_workers=1)
+        atlas_job = pool.submit(_prepared_atlas, atlas, site.config.seed, site.config.texture_size)
+        try:
+            self._init(site, intrinsics, camera, depth_noise, shadows, shadow_size, backend, lightmap_cache)
+            self.atlas = atlas_job.result()
+        finally:
+            pool.shutdown(wait=True)
+        if self.backend == "numba":
+            self._prepare_kernels()
+
+    def _init(self, site, intrinsics, camera, depth_noise, shadows, shadow_size, backend, lightmap_cache) -> None:
         self.site = site
         self.K = intrinsics or d435_intrinsics()
         self.camera = camera or CameraModel()
         self.depth_noise = depth_noise or DepthNoise()
-        self.atlas = atlas or TextureAtlas.build(site.config.seed, size=site.config.texture_size)
-        self.atlas.atlas_f32  # unpack once
         keep = site.valid_triangles()
         self._tri_index = np.flatnonzero(keep)  # scene primitive id -> site triangle id
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(site.vertices.astype(np.float32)),
-                            o3d.core.Tensor(site.triangles[keep].astype(np.uint32)))
-        self.scene = scene
+        self._scene = None
+        self._scene_lock = threading.Lock()
+        self.lightmap_cache = Path(lightmap_cache) if lightmap_cache else None
         tri = self._tri_index
         nrm = site.triangle_normals()[tri]
         # one (12, T) per-triangle table, gathered once per frame: normal, u basis + offset, v basis + offset, material
@@ -118,8 +172,59 @@ class Renderer:
         self.shadow_size = int(shadow_size)
         #: light-map texel size in metres: 20.48 m / shadow_size (512 -> 4 cm)
         self.lightmap_texel_m = float(np.clip(20.48 / max(self.shadow_size, 1), 0.005, 2.0))
+        self.backend = self._pick_backend(backend)
+        self._use_kernels = self.backend == "numba"
         self._bake_lightmap()
         self._lm_cache = None
+
+    @property
+    def scene(self):
+        """Open3D ``RaycastingScene`` of the site (built on first use: the compiled path needs it only to bake)."""
+        if self._scene is None:
+            with self._scene_lock:
+                if self._scene is None:
+                    import open3d as o3d
+
+                    scene = o3d.t.geometry.RaycastingScene()
+                    scene.add_triangles(o3d.core.Tensor(self.site.vertices.astype(np.float32)),
+                                        o3d.core.Tensor(self.site.triangles[self._tri_index].astype(np.uint32)))
+                    self._scene = scene
+        return self._scene
+
+    @staticmethod
+    def _pick_backend(backend: str) -> str:
+        if backend == "auto":
+            import os
+
+            backend = os.environ.get("LOWLIGHT_MAPPER_RENDERER", "auto").strip().lower() or "auto"
+            if backend not in ("auto", "numba", "numpy"):
+                raise ValueError(f"LOWLIGHT_MAPPER_RENDERER must be auto, numba or numpy, got {backend!r}")
+        if backend == "numpy":
+            return "numpy"
+        try:
+            from . import kernels  # noqa: F401
+        except ImportError as e:
+            if backend == "numba":
+                raise
+            log.warning("numba not available (%s): rendering with the slower numpy path", e)
+            return "numpy"
+        return "numba"
+
+    def _prepare_kernels(self) -> None:
+        """Arrays in the layout of :mod:`.kernels` (row-major per triangle / per pixel)."""
+        k = self.K
+        site = self.site
+        self._V = np.ascontiguousarray(site.vertices[site.triangles[self._tri_index]], np.float64)  # (T, 3, 3)
+        self._table_rows = np.ascontiguousarray(self._table.T)  # (T, 19) float32
+        self._xn = (np.arange(k.width, dtype=np.float64) - k.cx) / k.fx
+        self._yn = (np.arange(k.height, dtype=np.float64) - k.cy) / k.fy
+        self._dir_norm_hw = self._dir_norm.reshape(k.height, k.width)
+        self._foot_scale_hw = self._foot_scale.reshape(k.height, k.width)
+        self._falloff_hw = self._falloff.reshape(k.height, k.width)
+        self._ones_hw = np.ones((k.height, k.width), np.float32)
+        self._zeros_hw = np.zeros((k.height, k.width), np.float32)
+        #: near clipping distance of the rasteriser (m); nothing on the robot's path is nearer
+        self.z_near = 0.01
 
     # ------------------------------------------------------------------------------------------
     # light maps: the lamps are static, so their irradiance (with shadows) is baked once per site
@@ -136,8 +241,6 @@ class Renderer:
         combined into RGB with the lamps' flicker gains (one small matrix product) and each pixel
         does a bilinear lookup on the side it sees.
         """
-        import open3d as o3d
-
         site, tri = self.site, self._tri_index
         V = site.vertices[site.triangles[tri]]  # (T, 3, 3)
         tu, tv, uv0 = site.tri_u[tri], site.tri_v[tri], site.tri_uv0[tri]
@@ -180,8 +283,98 @@ class Renderer:
         P = P0[g_of] + A[g_of, :, 0] * du[:, None] + A[g_of, :, 1] * dv[:, None]  # (N, 3)
         n = nrm[first][g_of]
         L = len(self._lamps)
+        key = self._bake_key(P, n, N)
+        maps = self._cached_maps(key, (2, N, max(L, 1)))
+        if maps is None:
+            maps = self._bake_maps(P, n, A, g_of, hu, hv, N)
+            self._store_maps(key, maps)
+        self._lm_maps = maps.reshape(2 * N, -1)
+        self._lm_n = N
+        self._lm_intensity = np.asarray([lp.intensity for lp in self._lamps], np.float32).reshape(-1, 3)
+        # per-triangle lookup: base offset, row length, (u, v) origin and inverse texel size, max index
+        gt = grp
+        self._lm_base = base[gt].astype(np.int64)
+        self._lm_tab = np.stack([umin[gt], vmin[gt], 1.0 / hu[gt], 1.0 / hv[gt], nu[gt] - 1.0001, nv[gt] - 1.0001,
+                                 nu[gt].astype(np.float64)], 0).astype(np.float32)
+        self._table = np.concatenate([self._table, self._lm_tab], 0)
+        log.debug("light maps: %d groups, %d texels of %.3f m, %d lamps", G, N, h, L)
+
+    def _bake_key(self, P: np.ndarray, n: np.ndarray, N: int) -> str:
+        """Hash of everything the baked maps depend on: texel points and normals, geometry, lamps, settings."""
+        import hashlib
+
+        hsh = hashlib.sha256(f"lightmap-v{_BAKE_VERSION} shadows={self.shadows} N={N}".encode())
+        for a in (P, n, self.site.vertices, self.site.triangles[self._tri_index]):
+            hsh.update(np.ascontiguousarray(a).tobytes())
+        for lp in self._lamps:
+            hsh.update(repr((tuple(np.asarray(lp.position, float)), tuple(np.asarray(lp.direction, float)),
+                             float(lp.cos_inner), float(lp.cos_outer), float(lp.range_m))).encode())
+        return hsh.hexdigest()[:32]
+
+    def _cached_maps(self, key: str, shape: tuple) -> np.ndarray | None:
+        if self.lightmap_cache is None:
+            return None
+        f = self.lightmap_cache / f"{key}.npy"
+        try:
+            maps = np.load(f, allow_pickle=False)
+        except (OSError, ValueError):
+            return None
+        if maps.shape != shape or maps.dtype != np.float32:
+            return None
+        log.debug("light maps from the cache %s", f)
+        return maps
+
+    def _store_maps(self, key: str, maps: np.ndarray) -> None:
+        if self.lightmap_cache is None:
+            return
+        import os
+
+        try:
+            self.lightmap_cache.mkdir(parents=True, exist_ok=True)
+            f = self.lightmap_cache / f"{key}.npy"
+            tmp = f.with_name(f".{key}.{os.getpid()}.{threading.get_ident()}.npy")
+            np.save(tmp, maps, allow_pickle=False)
+            os.replace(tmp, f)
+            # keep the newest few (each is ~25 MB at the default 4 cm texels)
+            old = sorted(self.lightmap_cache.glob("*.npy"), key=lambda p: p.stat().st_mtime)[:-_CACHE_KEEP]
+            for p in old:
+                p.unlink(missing_ok=True)
+        except OSError as e:
+            log.warning("light-map cache %s not written: %s", self.lightmap_cache, e)
+
+    def _bake_maps(self, P, n, A, g_of, hu, hv, N) -> np.ndarray:
+        """(2, N, L) float32 irradiance weight of each lamp per texel, front and back side, with shadows."""
+        import open3d as o3d
+
+        L = len(self._lamps)
         maps = np.zeros((2, N, max(L, 1)), np.float32)  # [front/back, texel, lamp]
+        kern = None
+        if self._use_kernels:
+            from . import kernels as kern
+
+            P = np.ascontiguousarray(P)
+            n = np.ascontiguousarray(n)
+            A = np.ascontiguousarray(A)
         for li, lamp in enumerate(self._lamps):
+            if kern is not None:
+                w = np.empty(N)
+                facing = np.empty(N)
+                kern.lamp_weights(P, n, np.asarray(lamp.position, np.float64), np.asarray(lamp.direction, np.float64),
+                                  lamp.cos_outer > -1, float(lamp.cos_outer), float(lamp.cos_inner),
+                                  float(lamp.range_m), w, facing)
+                lit = np.flatnonzero(w > 0)
+                if self.shadows and lit.size:
+                    rays = np.empty((4 * lit.size, 6), np.float32)
+                    dist = np.empty(4 * lit.size)
+                    kern.shadow_rays(P, n, A, g_of, hu, hv, lit, facing, np.asarray(lamp.position, np.float64),
+                                     rays, dist)
+                    th = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+                    vis = (th >= dist * 0.98 - 0.04).reshape(4, -1).sum(0)
+                    w[lit] *= vis * 0.25
+                front = facing > 0
+                maps[0, :, li] = np.where(front, w, 0.0)
+                maps[1, :, li] = np.where(front, 0.0, w)
+                continue
             Lv = np.asarray(lamp.position, np.float64) - P
             d2 = np.einsum("nj,nj->n", Lv, Lv)
             d = np.sqrt(d2)
@@ -215,16 +408,7 @@ class Renderer:
             front = facing > 0
             maps[0, :, li] = np.where(front, w, 0.0)
             maps[1, :, li] = np.where(front, 0.0, w)
-        self._lm_maps = maps.reshape(2 * N, -1)
-        self._lm_n = N
-        self._lm_intensity = np.asarray([lp.intensity for lp in self._lamps], np.float32).reshape(-1, 3)
-        # per-triangle lookup: base offset, row length, (u, v) origin and inverse texel size, max index
-        gt = grp
-        self._lm_base = base[gt].astype(np.int64)
-        self._lm_tab = np.stack([umin[gt], vmin[gt], 1.0 / hu[gt], 1.0 / hv[gt], nu[gt] - 1.0001, nv[gt] - 1.0001,
-                                 nu[gt].astype(np.float64)], 0).astype(np.float32)
-        self._table = np.concatenate([self._table, self._lm_tab], 0)
-        log.debug("light maps: %d groups, %d texels of %.3f m, %d lamps", G, N, h, L)
+        return maps
 
     def lamp_gains(self, time_s: float) -> np.ndarray:
         """(L,) flicker gain of each lamp at ``time_s`` (1 without flicker)."""
@@ -270,15 +454,35 @@ class Renderer:
         pid = ans["primitive_ids"].numpy()
         return t, pid, d
 
+    def _raster(self, world_from_cam: np.ndarray):
+        """Primary visibility by the compiled rasteriser: (zbuf (H, W) float64, inf = none; pid (H, W) int32, -1)."""
+        from . import kernels
+
+        k = self.K
+        zbuf = np.empty((k.height, k.width), np.float64)
+        pid = np.empty((k.height, k.width), np.int32)
+        T = np.asarray(world_from_cam, np.float64)
+        kernels.raster(self._V, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), float(k.fx),
+                       float(k.fy), float(k.cx), float(k.cy), self._xn, self._yn, float(self.z_near), zbuf, pid)
+        return zbuf, pid
+
+    def visible(self, world_from_cam: np.ndarray):
+        """Primary visibility with the renderer's backend: (t (P,) float32 camera z or inf, triangle id (P,) int64)."""
+        if self.backend == "numba":
+            zbuf, pid = self._raster(world_from_cam)
+            return zbuf.reshape(-1).astype(np.float32), pid.reshape(-1).astype(np.int64)
+        t, pid, _ = self.cast(world_from_cam)
+        return t, pid
+
     def depth_clean(self, world_from_cam: np.ndarray) -> np.ndarray:
         """(H, W) float32 exact metric depth (camera z), 0 where nothing is hit."""
-        t, _, _ = self.cast(world_from_cam)
+        t, _ = self.visible(world_from_cam)
         z = np.where(np.isfinite(t), t, 0.0).astype(np.float32)
         return z.reshape(self.K.height, self.K.width)
 
     def hit_parts(self, world_from_cam: np.ndarray) -> np.ndarray:
         """(H, W) int index into ``site.part_names`` of the surface each pixel sees (-1 = nothing)."""
-        t, pid, _ = self.cast(world_from_cam)
+        t, pid = self.visible(world_from_cam)
         hit = np.isfinite(t)
         part = np.full(t.shape, -1, np.int64)
         part[hit] = self.site.tri_part[self._tri_index[pid[hit].astype(np.int64)]]
@@ -329,6 +533,10 @@ class Renderer:
 
     def radiance(self, world_from_cam: np.ndarray, time_s: float = 0.0):
         """Linear scene radiance (P, 3), exact depth (P,) (0 = no hit), hit mask (P,), cos of incidence (P,)."""
+        if self.backend == "numba":
+            sig, z, cosv = self._shade(world_from_cam, time_s, self._ones_hw, 1.0)
+            z = z.reshape(-1)
+            return sig.reshape(-1, 3), z, z > 0, cosv.reshape(-1)
         t, pid, d = self.cast(world_from_cam)
         hit = np.isfinite(t)
         z = np.where(hit, t, np.float32(0.0))
@@ -367,6 +575,25 @@ class Renderer:
         albedo[~hit] = self.camera.sky
         return albedo, z, hit, cos_view
 
+    def _shade(self, world_from_cam: np.ndarray, time_s: float, falloff: np.ndarray, gain: float):
+        """Compiled path: rasterise, then (H, W, 3) signal ``radiance * gain * falloff``, depth, cos incidence."""
+        from . import kernels
+
+        zbuf, pid = self._raster(world_from_cam)
+        k = self.K
+        _, tex_base, tex_stride, inv_tile = self.atlas.padded
+        atlas = self.atlas.padded_u8
+        sig = np.empty((k.height, k.width, 3), np.float32)
+        z = np.empty((k.height, k.width), np.float32)
+        cosv = np.empty((k.height, k.width), np.float32)
+        T = np.asarray(world_from_cam, np.float64)
+        kernels.shade(zbuf, pid, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), self._xn, self._yn,
+                      self._table_rows, self._lm_base, self._lightmap_rgb(time_s), int(self._lm_n), atlas, tex_base,
+                      tex_stride, self.atlas._nf, inv_tile, int(self.atlas.size), int(self.atlas.levels),
+                      self._foot_scale_hw, self._dir_norm_hw, falloff, np.float32(gain),
+                      np.float32(self.site.config.ambient), np.float32(self.camera.sky), sig, z, cosv)
+        return sig, z, cosv
+
     def render(self, world_from_cam: np.ndarray, time_s: float = 0.0, rng: np.random.Generator | None = None,
                index: int = 0) -> dict:
         """Render one frame.
@@ -379,10 +606,13 @@ class Renderer:
 
         rng = rng or np.random.default_rng([self.site.config.seed, 11, index])
         k = self.K
-        rad, z, hit, cosi = self.radiance(world_from_cam, time_s)
         cam = self.camera
-        sig = rad * (np.float32(cam.exposure) * self._falloff[:, None])
-        sig = sig.reshape(k.height, k.width, 3)
+        if self.backend == "numba":
+            sig, z, cosi = self._shade(world_from_cam, time_s, self._falloff_hw, float(np.float32(cam.exposure)))
+        else:
+            rad, z, hit, cosi = self.radiance(world_from_cam, time_s)
+            sig = rad * (np.float32(cam.exposure) * self._falloff[:, None])
+            sig = sig.reshape(k.height, k.width, 3)
         if cam.blur_sigma_px > 0:
             sig = cv2.GaussianBlur(sig, (0, 0), cam.blur_sigma_px)
         color = self._expose(sig, rng)
@@ -400,8 +630,17 @@ class Renderer:
         p = self.camera.sensor
         if p.poisson:
             return encode(sensor(sig, rng, p), p)
-        y = rng.standard_normal(sig.shape, dtype=np.float32)
         fw, g = float(p.full_well_e), float(p.gain)
+        if self.backend == "numba":
+            from . import kernels
+
+            flat = np.ascontiguousarray(sig, np.float32).reshape(-1)
+            out = np.empty(flat.shape, np.uint8)
+            kernels.expose(flat, _stream_key(rng), kernels.normal_table(), np.float32(g * g / fw),
+                           np.float32((g * p.read_noise_e / fw) ** 2), np.float32(g), np.float32(p.black_level),
+                           _linear_to_u8_lut(p), out)
+            return out.reshape(sig.shape)
+        y = rng.standard_normal(sig.shape, dtype=np.float32)
         v = sig * np.float32(g * g / fw)
         v += np.float32((g * p.read_noise_e / fw) ** 2)
         np.sqrt(v, out=v)
@@ -434,6 +673,17 @@ class Renderer:
         corr = cv2.resize(lo, (w, h), interpolation=cv2.INTER_CUBIC)
         # unit variance after interpolation, then the correlated share of the variance
         corr *= np.float32(np.sqrt(dn.correlated_fraction) / max(float(corr.std()), 1e-6))
+        if self.backend == "numba":
+            from . import kernels
+
+            out = np.empty((h, w), np.float32)
+            kernels.depth_errors(np.ascontiguousarray(z), np.ascontiguousarray(cos_incidence, np.float32), corr,
+                                 np.float32(1.0), _stream_key(rng), kernels.normal_table(),
+                                 np.float32(np.sqrt(1 - dn.correlated_fraction)), np.float32(dn.k_per_m),
+                                 np.float32(dn.min_depth_m), np.float32(dn.max_depth_m),
+                                 np.float32(np.cos(np.radians(dn.grazing_deg))), np.float32(dn.edge_rel),
+                                 np.float32(dn.dropout), out)
+            return out
         white = rng.standard_normal((h, w), dtype=np.float32)
         white *= np.float32(np.sqrt(1 - dn.correlated_fraction))
         corr += white

@@ -313,6 +313,24 @@ class TextureAtlas:
         return self._padded
 
     @property
+    def padded_u8(self) -> np.ndarray:
+        """(N, 4) uint8 RGBA: the texels of :attr:`padded` as stored (albedo * 255), same layout.
+
+        ``padded[0] == padded_u8[:, :3] * float32(1 / 255)`` exactly; the compiled renderer reads
+        this (a quarter of the memory traffic) and scales in the same float32 operation.
+        """
+        if getattr(self, "_padded_u8", None) is None:
+            a = self.atlas.view(np.uint8).reshape(-1, 4)
+            parts = []
+            for m in range(self.base.shape[0]):
+                for li in range(self.levels):
+                    n = self.size >> li
+                    tile = a[self.base[m, li]:self.base[m, li] + n * n].reshape(n, n, 4)
+                    parts.append(np.pad(tile, ((1, 1), (1, 1), (0, 0)), mode="wrap").reshape(-1, 4))
+            self._padded_u8 = np.ascontiguousarray(np.concatenate(parts))
+        return self._padded_u8
+
+    @property
     def base32(self) -> np.ndarray:
         return self.base
 

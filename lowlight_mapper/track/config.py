@@ -33,6 +33,9 @@ class TrackConfig:
     local_map_keyframes: int = 5  # map points of this many recent keyframes are kept for tracking
     min_inliers: int = 15  # below: weak tracking (depth ICP carries the pose in RGB-D)
     min_inlier_ratio: float = 0.3  # below this share of PnP inliers tracking counts as weak
+    rgbd_ransac_threshold_px: float = 1.0  # RGB-D: PnP inlier threshold (0 = ransac_threshold_px); the depth term keeps 1 px stable
+    depth_weight: float = 1.0  # RGB-D: weight of the frame's own depth in the motion-only refinement (0 = reprojection only)
+    map_point_fusion: bool = True  # RGB-D: a map point is the noise-weighted mean over the keyframes that measured it
     icp_fallback: bool = True  # RGB-D: point-to-plane ICP against the keyframe when colour is weak
     icp_method: str = "projective"  # projective (fast, prior on the prediction) | open3d (tensor ICP, KD-tree)
     icp_prior: float = 1.0  # projective ICP: weight of the pull towards the predicted pose
@@ -71,6 +74,8 @@ class TrackConfig:
             raise ValueError(f"lk_window must be odd and >= 3, got {self.lk_window}")
         if not 0 <= self.lk_levels <= 8:
             raise ValueError(f"lk_levels must be in 0..8, got {self.lk_levels}")
+        if self.rgbd_ransac_threshold_px < 0 or self.depth_weight < 0:
+            raise ValueError("rgbd_ransac_threshold_px and depth_weight must be >= 0")
         if self.fb_threshold_px <= 0 or self.ransac_threshold_px <= 0:
             raise ValueError("fb_threshold_px and ransac_threshold_px must be > 0")
         if not 0.0 <= self.keyframe_min_tracked <= 1.0:

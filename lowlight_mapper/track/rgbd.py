@@ -20,12 +20,13 @@ share of its tracks still alive drops below ``keyframe_min_tracked`` or fewer th
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 
 from ..geometry import Intrinsics, invert_pose
 from .config import TrackConfig
-from .vo import FrameResult, Keyframe, TrackerBase, motion_too_large, solve_pnp
+from .vo import FrameResult, Keyframe, TrackerBase, motion_too_large, refine_pose_rgbd, solve_pnp
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +85,12 @@ class RGBDTracker(TrackerBase):
     mode = "rgbd"
 
     def __init__(self, cfg: TrackConfig, intrinsics: Intrinsics):
+        if cfg.rgbd_ransac_threshold_px > 0:
+            cfg = replace(cfg, ransac_threshold_px=cfg.rgbd_ransac_threshold_px)
         super().__init__(cfg, intrinsics)
         self.map_xyz: dict[int, np.ndarray] = {}  # track id -> world point
         self.map_kf: dict[int, int] = {}  # track id -> keyframe number that created it
+        self.map_w: dict[int, float] = {}  # track id -> accumulated weight (map_point_fusion)
         self._o3d = None
 
     # ---- depth geometry ----------------------------------------------------------------------
@@ -232,10 +236,16 @@ class RGBDTracker(TrackerBase):
         good = d > 0
         if good.any():
             pw = self.intr.backproject(uv[good], d[good]) @ pose[:3, :3].T + pose[:3, 3]
-            for t, p in zip(ids[good].tolist(), pw):
+            wgt = 1.0 / np.square(0.003 + 0.0015 * np.square(d[good]))  # inverse depth-noise variance
+            for t, p, wt in zip(ids[good].tolist(), pw, wgt):
                 if t not in self.map_xyz:
                     self.map_xyz[t] = p
                     self.map_kf[t] = kf_no
+                    self.map_w[t] = wt
+                elif cfg.map_point_fusion:  # weighted mean over the keyframes that measured it
+                    w0 = self.map_w[t]
+                    self.map_xyz[t] = (w0 * self.map_xyz[t] + wt * p) / (w0 + wt)
+                    self.map_w[t] = w0 + wt
         kf.extra["xyz"] = {t: self.map_xyz[t] for t in ids.tolist() if t in self.map_xyz}
         self.keyframes.append(kf)
         # forget map points of dead tracks outside the local window
@@ -244,6 +254,7 @@ class RGBDTracker(TrackerBase):
         for t in [t for t, k in self.map_kf.items() if k < oldest and t not in live]:
             del self.map_xyz[t]
             del self.map_kf[t]
+            self.map_w.pop(t, None)
         self.release_images(max(cfg.reloc_keyframes, 2))
         return kf
 
@@ -317,6 +328,10 @@ class RGBDTracker(TrackerBase):
             pose, weak, n_in = None, True, 0
         if pose is not None and not weak:
             self.fe.drop(ids[sel[~inl]])
+            if cfg.depth_weight > 0 and depth_m is not None:
+                d_cur = sample_depth(depth_m, img[inl], cfg.depth_min_m, cfg.depth_max_m)
+                pose = refine_pose_rgbd(self.K, obj[inl], img[inl], d_cur, pose, cfg.depth_weight,
+                                        huber_px=cfg.ransac_threshold_px)
         source = "pnp" if pose is not None else ""
         if weak and cfg.icp_fallback and depth_m is not None and self.lost_count == 0:
             kf = self.recent_keyframes(1)

@@ -26,7 +26,7 @@ from .vo import FrameResult, TrackerBase
 
 log = logging.getLogger(__name__)
 
-VERSION = 1
+VERSION = 1  # output unchanged by the I/O changes of issue 9
 FRAMES_CSV_COLUMNS = ("index", "timestamp", "status", "segment", "keyframe", "corners", "tracked", "inliers",
                       "parallax_px", "ms")
 
@@ -71,16 +71,29 @@ def enhanced_frames(seq, enhancer, use_depth: bool = True, batch_size: int = 8):
 
 
 def sequence_frames(seq, frames=None, use_depth: bool = True) -> Iterator[tuple[int, float, np.ndarray, np.ndarray | None]]:
-    """Grey from ``frames`` (a FrameStore) when it holds the frame, else from the recording; depth from the recording."""
-    for fr in seq:
-        grey = fr.grey_u8
-        if frames is not None:
-            if fr.index not in frames:
-                raise InputError(frames.root, f"enhanced frame {fr.index} missing from the frame store")
-            grey = frames.grey(fr.index)
-            if grey.shape != fr.grey_u8.shape:
-                raise InputError(frames.root, f"frame {fr.index}: enhanced image {grey.shape} differs from the recording's {fr.grey_u8.shape}")
-        yield fr.index, fr.timestamp, grey, (fr.depth_m if use_depth else None)
+    """Grey from ``frames`` (a FrameStore) when it holds the frame, else from the recording; depth from the recording.
+
+    With a FrameStore only the depth stream of the recording is decoded (where the reader can
+    skip colour); everything is read in a background thread, ahead of the tracker.
+    """
+    from ..io.stream import prefetch, read_frames
+
+    k = seq.intrinsics
+    src = read_frames(seq, color=frames is None, depth=use_depth)
+
+    def items():
+        for fr in src:
+            grey = fr.grey_u8
+            if frames is not None:
+                if fr.index not in frames:
+                    raise InputError(frames.root, f"enhanced frame {fr.index} missing from the frame store")
+                grey = frames.grey(fr.index)
+                shape = fr.grey_u8.shape if fr.grey_u8 is not None else (k.height, k.width)
+                if grey.shape != shape:
+                    raise InputError(frames.root, f"frame {fr.index}: enhanced image {grey.shape} differs from the recording's {shape}")
+            yield fr.index, fr.timestamp, grey, (fr.depth_m if use_depth else None)
+
+    yield from prefetch(items(), depth=8, name="track-read")
 
 
 # --------------------------------------------------------------------------------------------

@@ -161,6 +161,65 @@ def solve_pnp(K: np.ndarray, obj: np.ndarray, img: np.ndarray, cfg: TrackConfig,
     return invert_pose(T), inl
 
 
+def refine_pose_rgbd(K: np.ndarray, obj: np.ndarray, img: np.ndarray, depth_m: np.ndarray,
+                     world_from_cam: np.ndarray, depth_weight: float = 1.0, depth_sigma: tuple = (0.003, 0.0015),
+                     huber_px: float = 1.5, iterations: int = 5) -> np.ndarray:
+    """Motion-only refinement on reprojection AND measured depth (the RGB-D analogue of stereo BA).
+
+    Residuals per correspondence: the reprojection error (u, v) in pixels, and, where the frame's
+    own depth ``depth_m[i] > 0`` at the tracked pixel, the depth error ``(z_pred - d) / sigma(d)``
+    with the Kinect-like noise ``sigma(d) = a + b d^2`` (``depth_sigma``, metres) scaled to pixel
+    units (one pixel of reprojection ~ one sigma of depth) and by ``depth_weight``. PnP constrains
+    the motion along the optical axis weakly (a small change of the projected spread); the depth
+    term fixes it with the frame's own depth. Gauss-Newton with Huber weights on a left
+    perturbation of ``cam_from_world``. Returns the refined ``world_from_cam`` (the input when the
+    system is degenerate).
+    """
+    from ..geometry import so3_exp
+
+    T = invert_pose(world_from_cam)  # cam_from_world
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    has_d = depth_m > 0
+    sig = depth_sigma[0] + depth_sigma[1] * np.square(depth_m)
+    wd = np.where(has_d, depth_weight / np.maximum(sig, 1e-6), 0.0)
+    for _ in range(iterations):
+        pc = obj @ T[:3, :3].T + T[:3, 3]
+        z = pc[:, 2]
+        if np.any(z <= 1e-6):
+            break
+        iz = 1.0 / z
+        ru = fx * pc[:, 0] * iz + cx - img[:, 0]
+        rv = fy * pc[:, 1] * iz + cy - img[:, 1]
+        rz = (z - depth_m) * wd
+        # d pc / d xi (left perturbation, xi = (omega, v)): [-[pc]x | I]
+        x, y = pc[:, 0], pc[:, 1]
+        zero, one = np.zeros_like(z), np.ones_like(z)
+        dpc = np.stack([np.stack([zero, z, -y, one, zero, zero], 1),
+                        np.stack([-z, zero, x, zero, one, zero], 1),
+                        np.stack([y, -x, zero, zero, zero, one], 1)], 1)  # (N, 3, 6)
+        Ju = fx * iz[:, None] * dpc[:, 0] - fx * x[:, None] * (iz * iz)[:, None] * dpc[:, 2]
+        Jv = fy * iz[:, None] * dpc[:, 1] - fy * y[:, None] * (iz * iz)[:, None] * dpc[:, 2]
+        Jz = wd[:, None] * dpc[:, 2]
+        e = np.sqrt(ru * ru + rv * rv)
+        w = np.where(e < huber_px, 1.0, huber_px / np.maximum(e, 1e-9))
+        wz = np.where(np.abs(rz) < huber_px, 1.0, huber_px / np.maximum(np.abs(rz), 1e-9)) * has_d
+        H = (Ju * w[:, None]).T @ Ju + (Jv * w[:, None]).T @ Jv + (Jz * wz[:, None]).T @ Jz
+        g = (Ju * w[:, None]).T @ ru + (Jv * w[:, None]).T @ rv + (Jz * wz[:, None]).T @ rz
+        try:
+            dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(dx)):
+            break
+        dT = np.eye(4)
+        dT[:3, :3] = so3_exp(dx[:3])
+        dT[:3, 3] = dx[3:]
+        T = dT @ T
+        if np.linalg.norm(dx) < 1e-7:
+            break
+    return invert_pose(T)
+
+
 def motion_too_large(a: np.ndarray, b: np.ndarray, max_m: float, max_deg: float = 30.0) -> bool:
     d = invert_pose(a) @ b
     return bool(np.linalg.norm(d[:3, 3]) > max_m or rotation_angle_deg(d[:3, :3]) > max_deg)
