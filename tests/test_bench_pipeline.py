@@ -58,7 +58,9 @@ def test_suite_on_tiny_site(tiny_site, tmp_path):
     assert ours["frames"] == 34 and ours["runs"] == 1
     ate = ours["ATE Sim3 cm (median)"]
     assert isinstance(ate, float) and math.isfinite(ate) and 0 < ate < 5.0  # cm, on 34 frames of a 1.1 m path
-    assert math.isfinite(ours["ATE SE3 cm"]) and 0 < ours["RPE 1 s cm"] < 5.0
+    # RPE over 1 s of a 1.1 s, 160x120 recording is a handful of pairs: across noise realisations of the
+    # same site it spans 1.5-18 cm (synth notes), so this only checks that it is a sane number
+    assert math.isfinite(ours["ATE SE3 cm"]) and 0 < ours["RPE 1 s cm"] < 25.0
     assert ours["with pose %"] > 90
     for col in ("enhance ms/f", "track ms/f", "refine ms/f", "fuse ms/f"):
         assert ours[col] is not None and ours[col] >= 0, col
