@@ -47,3 +47,18 @@ def test_realtime_summary():
     rt = realtime_summary(stages, {"frames": 300, "rate_hz": 30.0})
     assert not rt["complete"] and rt["seconds"] == pytest.approx(7.5)
     assert realtime_summary(stages, {"frames": 300}) is None
+
+
+def test_passive_openmp_unless_the_user_chose():
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os; from lowlight_mapper.pipeline import passive_openmp; passive_openmp(); "
+            "print(os.environ.get('OMP_WAIT_POLICY'))")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "PASSIVE"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ACTIVE"

@@ -288,10 +288,16 @@ COLUMNS = ["sequence", "method", "enhancer", "runs", "ATE Sim3 median (m)", "ATE
 
 
 def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], frames: list[dict],
-         ref: dict | None = None) -> dict:
+         ref: dict | None = None, self_ref: bool = False) -> dict:
+    """One table row (median over the runs). ``self_ref``: the lit runs, whose "vs own lit run" column
+    is the seed-to-seed floor (runs 2.. against run 1)."""
+    if self_ref and len(runs) > 1:
+        ref = runs[0]["poses"]
     ev = [evaluate(r["poses"], frames, ref) for r in runs]
+    if self_ref and len(runs) > 1:
+        ev[0]["vs_ref"] = float("nan")
     a3 = np.array([e["ate_sim3"] for e in ev])
-    med = lambda k: float(np.median([e[k] for e in ev]))  # noqa: E731
+    med = lambda k: float(np.nanmedian([e[k] for e in ev]))  # noqa: E731
     mm = lambda k: float(np.median([r[k] for r in runs]))  # noqa: E731
     spread = f"{np.nanmin(a3):.4f}-{np.nanmax(a3):.4f}" if len(a3) > 1 else "–"
     ph = np.median(np.array([e["phases"] for e in ev]), axis=0)
@@ -299,7 +305,7 @@ def _row(table: Table, seq_name: str, method: str, enh: str, runs: list[dict], f
     inl = (" / ".join(f"{v:.0f}" for v in np.median(np.array([r["inliers"] for r in runs]), axis=0))
            if all("inliers" in r for r in runs) else "–")
     table.add(seq_name, method, enh, len(runs), float(np.median(a3)), spread, med("ate_se3"), med("scale"), med("rpe"),
-              phases, med("vs_ref") if ref is not None else None, inl,
+              phases, med("vs_ref") if ref is not None and len(ev) > int(self_ref) else None, inl,
               f"{100 * mm('share'):.1f} %", int(mm("segments")), int(mm("lost")), int(mm("depth_carried")), mm("ms"))
     return {"ate_sim3": float(np.median(a3)), "spread": spread, "runs": [float(x) for x in a3]}
 
@@ -321,7 +327,8 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
     acc.notes.append("ATE by phase: the run aligned once (Sim(3)) to the ground truth, RMSE over the frames of each phase "
                      "of the schedule (first 20 % dim, ramp to 60 %, very dark after). vs own lit run: Sim(3) RMSE "
                      "against the same method's first run on the lit frames (what the darkness costs, with the "
-                     "KinectFusion ground truth's own error of a few cm taken out). PnP inliers: mean per frame by phase.")
+                     "KinectFusion ground truth's own error of a few cm taken out); on the lit rows: the other seeds "
+                     "against the first (the floor set by RANSAC alone). PnP inliers: mean per frame by phase.")
     espeed = Table("Enhancer cost on the dark kitchen (ms/frame, 640x480 grey)", ["enhancer", "ms/frame"])
     peer_enhancers = tuple(enhancers) if peer_enhancers is None else tuple(peer_enhancers)
     o3d_enhancers = peer_enhancers if o3d_enhancers is None else tuple(o3d_enhancers)
@@ -342,7 +349,7 @@ def run_suite(data_dir: Path, n_frames: int | None = None, seeds: int = 5, enhan
         if lit:
             lit_ref[method] = runs[0]["poses"]
         summary[(seq_name, method, enh)] = _row(acc, seq_name, method, enh, runs, frames,
-                                                None if lit else lit_ref.get(method))
+                                                None if lit else lit_ref.get(method), self_ref=lit)
 
     for seq_name in sequences:
         dark = seq_name.endswith("dark")

@@ -176,7 +176,10 @@ class TSDFVolume:
             return 0
         h, w = d.shape
         o3d_scale = 1.0 / depth_scale if units else 1.0
-        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d))).to(self.device)
+        d = np.ascontiguousarray(d) if d.flags.writeable else d.copy()
+        # from_numpy shares the array's memory (o3c.Tensor(array) copies it: ~1 ms per 640x480 frame);
+        # d and c stay referenced until the integration returns
+        depth_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(d)).to(self.device)
         intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
         extr = o3c.Tensor(np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64)))
         coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, o3d_scale, self.depth_max,
@@ -200,7 +203,8 @@ class TSDFVolume:
                     c = cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
                 if not units:  # Open3D takes (float depth, float colour) or (uint16 depth, uint8 colour)
                     c = c.astype(np.float32) * np.float32(1.0 / 255.0)
-            color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c))).to(self.device)
+            c = np.ascontiguousarray(c) if c.flags.writeable else c.copy()
+            color_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(c)).to(self.device)
             self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, o3d_scale, self.depth_max,
                                self.trunc_voxels)
         else:
