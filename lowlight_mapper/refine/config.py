@@ -34,7 +34,7 @@ class RefineConfig:
     loop_min_gap_keyframes: int = 15  # candidates at least this many keyframes apart
     loop_min_inliers: int = 40  # geometrically verified matches needed to accept a loop
     loop_candidates: int = 2  # best candidates (predicted overlap, else appearance) verified per keyframe (demo: 3 -> 2 same loops, 30 % fewer matchings)
-    loop_features: int = 500  # ORB features per keyframe (1000: matching 4x slower, demo ATE 0.57 -> 0.52 cm)
+    loop_features: int = 1000  # ORB features per keyframe (500: matching 4x faster, demo ATE 0.65 -> 0.68 cm)
     loop_search_radius: float = 1.0  # candidates' camera centres within this many median scene depths (0: no gate) ...
     loop_drift_fraction: float = 0.05  # ... plus this share of the path walked between them (VO drift)
     loop_max_view_angle_deg: float = 70.0  # candidates' optical axes at most this far apart
