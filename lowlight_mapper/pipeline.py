@@ -188,7 +188,7 @@ def _fuse(ctx: StageContext, out: Path) -> dict | None:
 
 def _export(ctx: StageContext, out: Path) -> dict | None:
     fn = _stage_fn("lowlight_mapper.export.stage", "export_stage")
-    return fn(ctx.recipe.export, ctx.dir("40_fuse"), ctx.dir("30_refine"), out)
+    return fn(ctx.recipe.export, ctx.dir("40_fuse"), ctx.dir("30_refine"), out, frames=_frames(ctx))
 
 
 def _evaluate(ctx: StageContext, out: Path) -> dict | None:

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lowlight_mapper.cli import main
@@ -86,6 +87,23 @@ def full_run(site, tmp_path_factory) -> Path:
     return run
 
 
+def _check_model_images(run: Path) -> None:
+    """Every real image the exported COLMAP model names is in 50_export/images, pixel-equal to the store."""
+    import cv2
+    import pycolmap
+
+    from lowlight_mapper.io.framestore import FrameStore
+
+    rec = pycolmap.Reconstruction(str(run / "50_export" / "sparse"))
+    store = FrameStore(run / "10_enhance" / "frames")
+    names = [im.name for im in rec.images.values() if im.name.endswith(".png")]
+    assert len(names) >= 2
+    for name in names:
+        img = cv2.imread(str(run / "50_export" / "images" / name), cv2.IMREAD_UNCHANGED)
+        assert img is not None, name
+        np.testing.assert_array_equal(img, store.grey(int(name.split(".")[0])))
+
+
 def test_full_run_outputs_and_accuracy(full_run, site):
     run = full_run
     for f in ("trajectory.tum", "mesh.ply", "mesh.glb", "sparse/cameras.bin", "sparse/images.bin",
@@ -93,6 +111,7 @@ def test_full_run_outputs_and_accuracy(full_run, site):
               "00_read/info.json", "10_enhance/brightness.csv", "20_track/frames.csv", "30_refine/loops.txt",
               "40_fuse/mesh.ply", "50_export/plan.png", "60_evaluate/metrics.json"):
         assert (run / f).exists(), f
+    _check_model_images(run)
     rep = json.loads((run / "report.json").read_text())
     assert rep["info"]["frames"] == FRAMES and rep["info"]["sensor"] == "rgbd"
     assert set(rep["stages"]) == {"00_read", "10_enhance", "20_track", "30_refine", "40_fuse", "50_export",

@@ -55,7 +55,12 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    res = export_stage(cfg, fuse_dir, refine_dir if refine_dir and refine_dir.is_dir() else None, out)
+    frames = None
+    if (src / "10_enhance" / "frames").is_dir():
+        from ..io.framestore import FrameStore
+
+        frames = FrameStore(src / "10_enhance" / "frames")
+    res = export_stage(cfg, fuse_dir, refine_dir if refine_dir and refine_dir.is_dir() else None, out, frames=frames)
     print(f"exported to {out} ({res['frame']} frame): {', '.join(res['files'])}")
     if "glb_has_color" in res:
         print(f"  mesh.glb vertex colours (COLOR_0): {'yes' if res['glb_has_color'] else 'NO'}")

@@ -19,6 +19,7 @@ class ExportConfig:
     plan_trajectory: bool = True  # draw the camera path on the plan
     point_cloud: bool = True  # fused point cloud as PLY
     sparse: bool = True  # copy the COLMAP model (sparse/) and the sparse cloud (sparse.ply) from the refine stage
+    sparse_images: bool = True  # write the images the COLMAP model names (images/, enhanced grey PNG) so COLMAP's GUI opens it
 
     def validate(self) -> None:
         bad = [f for f in self.mesh_formats if f.lower() not in ("ply", "obj", "glb")]

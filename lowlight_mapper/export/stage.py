@@ -5,7 +5,9 @@
 - ``mesh.{ply,obj,glb}`` (vertex colours in all three; GLB in glTF's +Y-up convention unless
   ``export.glb_y_up`` is off) and ``mesh_decimated.*`` when the fuse stage wrote a viewing copy;
 - ``pointcloud.ply`` (fused) and ``sparse.ply`` (the refine stage's sparse cloud);
-- ``sparse/`` (the COLMAP model, as refined: in the refine stage's world frame);
+- ``sparse/`` (the COLMAP model, as refined: in the refine stage's world frame) and ``images/``, the
+  keyframe images it names (enhanced grey PNG; ``frames``: the frame store, when given), so that
+  ``colmap gui`` opens the model with ``images/`` as its image path;
 - ``trajectory.tum`` (the refined trajectory, in the frame of the mesh: the site frame when the
   fuse stage applied one, else the world frame);
 - ``plan.png``: a top-down orthographic plan with scale bar, axes and the camera path;
@@ -31,7 +33,8 @@ log = logging.getLogger(__name__)
 VERSION = 1
 
 
-def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path | None, out_dir: str | Path) -> dict:
+def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path | None, out_dir: str | Path,
+                 frames=None) -> dict:
     import open3d as o3d
 
     from ..fuse.clean import write_point_cloud_atomic
@@ -89,6 +92,10 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path
             shutil.rmtree(out_dir / "sparse", ignore_errors=True)
             tmp.replace(out_dir / "sparse")
             files.append("sparse/")
+            if cfg.sparse_images and frames is not None:
+                n = write_model_images(out_dir / "sparse", frames, out_dir / "images")
+                if n:
+                    files.append("images/")
         else:
             log.warning("export: no COLMAP model in %s; sparse/ not exported", refine_dir)
         if refine_dir is not None and (refine_dir / "sparse.ply").is_file():
@@ -110,3 +117,39 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path
     atomic_write_json(out_dir / "export.json", out)
     log.info("exported %s", ", ".join(files))
     return out
+
+
+def write_model_images(sparse_dir: Path, frames, images_dir: Path) -> int:
+    """Write the images a COLMAP model names (``NNNNNN.grey.png``) from a frame store into ``images_dir``.
+
+    COLMAP's GUI (File > Import model, with ``images/`` as the image path) then shows the keyframes.
+    Only names of the form ``<frame index>.<anything>.png`` are written, from ``frames.grey(index)``
+    (the enhanced grey frames the tracker saw); names the store lacks are skipped with a warning.
+    The folder is written under a temporary name and renamed, so it is never half-written.
+    Returns the number of images written.
+    """
+    import cv2
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sparse_dir))
+    tmp = images_dir.parent / (images_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    n = missing = 0
+    for img in rec.images.values():
+        name = img.name
+        stem = name.split(".", 1)[0]
+        if not name.endswith(".png") or not stem.isdigit():
+            continue
+        idx = int(stem)
+        if idx not in frames:
+            missing += 1
+            continue
+        if not cv2.imwrite(str(tmp / name), frames.grey(idx), [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"could not write {tmp / name}")
+        n += 1
+    if missing:
+        log.warning("export: %d image(s) named by the COLMAP model are not in %s", missing, getattr(frames, "root", frames))
+    shutil.rmtree(images_dir, ignore_errors=True)
+    tmp.replace(images_dir)
+    return n
