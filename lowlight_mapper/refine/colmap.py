@@ -104,6 +104,23 @@ def _project(intr: Intrinsics, cam_from_world: np.ndarray, X: np.ndarray) -> tup
     return uv, z
 
 
+def dlt_grouped_tracks(obs_idx: np.ndarray, track_of_obs: np.ndarray, projection_of, uvn: np.ndarray,
+                       X: np.ndarray) -> None:
+    """Triangulate tracks by DLT into ``X`` (in place), batching tracks of equal length.
+
+    ``obs_idx``: observation indices grouped by track (each track's observations contiguous);
+    ``track_of_obs``: the track of each of them; ``projection_of(idx)``: the ``(..., 3, 4)``
+    cam_from_world matrices of observations ``idx``; ``uvn``: normalised image coordinates of all
+    observations.
+    """
+    starts = np.r_[0, np.nonzero(np.diff(track_of_obs))[0] + 1]
+    lens = np.diff(np.r_[starts, len(obs_idx)])
+    for L in np.unique(lens):
+        g = starts[lens == L]
+        idx = obs_idx[g[:, None] + np.arange(L)]
+        X[track_of_obs[g]] = _batched_dlt(projection_of(idx), uvn[idx])
+
+
 def _batched_dlt(P: np.ndarray, uvn: np.ndarray) -> np.ndarray:
     """Multi-view DLT for n tracks of L views each: P (n, L, 3, 4), uvn (n, L, 2) -> (n, 3) (NaN if at infinity)."""
     A = np.concatenate([uvn[..., :1] * P[..., 2, :] - P[..., 0, :], uvn[..., 1:2] * P[..., 2, :] - P[..., 1, :]], 1)
@@ -177,13 +194,7 @@ def initialise_points(
         need = ~has_d & (n_act >= cfg.min_track_length)
         if np.any(need):
             a_idx = np.nonzero(active & need[inv])[0]  # grouped by track (sel is sorted by track)
-            t_of = inv[a_idx]
-            starts = np.r_[0, np.nonzero(np.diff(t_of))[0] + 1]
-            lens = np.diff(np.r_[starts, len(a_idx)])
-            for L in np.unique(lens):
-                g = starts[lens == L]
-                idx = a_idx[g[:, None] + np.arange(L)]
-                X[t_of[g]] = _batched_dlt(P_obs[idx, :3, :], uvn[idx])
+            dlt_grouped_tracks(a_idx, inv[a_idx], lambda idx: P_obs[idx, :3, :], uvn, X)
         return n_act
 
     for thr in (9.0 * thr2, 2.0 * thr2, thr2, thr2):

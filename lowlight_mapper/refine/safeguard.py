@@ -50,7 +50,7 @@ def track_consistency(intr: Intrinsics, kf_world_from_cam: np.ndarray, obs_kf: n
     depth, else a multi-view DLT); no observation is dropped, errors are truncated at
     ``cfg.max_reproj_error_px``. Returns ``{"rms_px", "inlier_share", "tracks", "observations"}``.
     """
-    from .colmap import _batched_dlt, _project
+    from .colmap import _project, dlt_grouped_tracks
 
     out = {"rms_px": float("nan"), "inlier_share": float("nan"), "tracks": 0, "observations": 0}
     if len(obs_kf) == 0:
@@ -83,13 +83,7 @@ def track_consistency(intr: Intrinsics, kf_world_from_cam: np.ndarray, obs_kf: n
         Kinv = np.linalg.inv(intr.K)
         uvn = uv @ Kinv[:2, :2].T + Kinv[:2, 2]
         idx_all = np.nonzero(need[inv])[0]
-        t_of = inv[idx_all]
-        starts = np.r_[0, np.nonzero(np.diff(t_of))[0] + 1]
-        lens = np.diff(np.r_[starts, len(idx_all)])
-        for L in np.unique(lens):
-            g = starts[lens == L]
-            idx = idx_all[g[:, None] + np.arange(L)]
-            X[t_of[g]] = _batched_dlt(cam_from_world[okf[idx], :3, :], uvn[idx])
+        dlt_grouped_tracks(idx_all, inv[idx_all], lambda idx: cam_from_world[okf[idx], :3, :], uvn, X)
     ok = np.all(np.isfinite(X[inv]), 1)
     uvp, z = _project(intr, cam_from_world[okf[ok]], X[inv[ok]])
     thr = cfg.max_reproj_error_px
