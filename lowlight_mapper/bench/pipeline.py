@@ -318,39 +318,22 @@ def _open_recording(spec: dict):
 def open3d_odometry(seq, depth_trunc: float = 4.0):
     """Open3D RGB-D odometry (hybrid photometric + geometric term) chained frame to frame, streamed.
 
-    The same method as :func:`lowlight_mapper.bench.track.run_open3d_odometry` (the previous motion
-    as the initial guess), over the raw grey frames of ``seq`` one at a time, so the peak memory
-    is the method's, not a list of decoded frames. Returns (Trajectory, seconds in odometry, failures).
+    :func:`lowlight_mapper.bench.track.open3d_odometry_chain` over the raw grey frames of ``seq``
+    one at a time, so the peak memory is the method's, not a list of decoded frames. Returns
+    (Trajectory, seconds in odometry, failures).
     """
-    import open3d as o3d
-
     from ..geometry import Trajectory
     from ..io.base import rgb_to_grey
+    from .track import open3d_odometry_chain
 
-    intr = seq.intrinsics
-    pin = o3d.camera.PinholeCameraIntrinsic(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
-    opt = o3d.pipelines.odometry.OdometryOption()
-    jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
-    pose, prev, vel = np.eye(4), None, np.eye(4)
+    items = ((fr.timestamp, fr.grey_u8 if fr.grey_u8 is not None else rgb_to_grey(fr.color_u8), fr.depth_m)
+             for fr in seq)
     times, poses, secs, fails = [], [], 0.0, 0
-    for fr in seq:
-        grey = fr.grey_u8 if fr.grey_u8 is not None else rgb_to_grey(fr.color_u8)
-        t0 = time.perf_counter()
-        c = o3d.geometry.Image(np.ascontiguousarray(np.repeat(grey[..., None], 3, axis=2)))
-        d = o3d.geometry.Image(np.ascontiguousarray(fr.depth_m.astype(np.float32)))
-        cur = o3d.geometry.RGBDImage.create_from_color_and_depth(c, d, depth_scale=1.0, depth_trunc=depth_trunc,
-                                                                 convert_rgb_to_intensity=True)
-        if prev is not None:
-            ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(cur, prev, pin, vel, jac, opt)
-            if ok:
-                vel = np.asarray(T)
-            else:
-                fails += 1
-            pose = pose @ vel  # world_from_prev @ prev_from_cur
-        secs += time.perf_counter() - t0
-        times.append(fr.timestamp)
-        poses.append(pose.copy())
-        prev = cur
+    for t, pose, ok, s in open3d_odometry_chain(items, seq.intrinsics, depth_trunc):
+        times.append(t)
+        poses.append(pose)
+        secs += s
+        fails += not ok
     return Trajectory(np.asarray(times), np.stack(poses)), secs, fails
 
 

@@ -245,35 +245,45 @@ def run_frame_to_frame(frames: list[dict], greys: list[np.ndarray], intr: Intrin
             "lost": fails, "relocalised": 0, "depth_carried": 0}
 
 
-def run_open3d_odometry(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, stride: int = 1) -> dict:
-    """Open3D's RGB-D odometry (hybrid photometric + depth term), chained frame to frame."""
+def open3d_odometry_chain(items, intr: Intrinsics, depth_trunc: float = 4.0):
+    """Open3D's RGB-D odometry (hybrid photometric + depth term), chained frame to frame.
+
+    The previous motion is the initial guess of the next. ``items``: an iterable of
+    ``(key, grey_u8, depth_m)``, consumed one at a time (a streamed recording stays streamed).
+    Yields ``(key, world_from_cam, ok, seconds)``: the chained pose (the first frame is the
+    origin), whether Open3D converged for this frame, and the seconds spent on it (building the
+    RGBD image and the odometry; producing the item is not counted).
+    """
     import open3d as o3d
 
     pin = o3d.camera.PinholeCameraIntrinsic(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
     opt = o3d.pipelines.odometry.OdometryOption()
     jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
-
-    def rgbd(g, d):
-        c = o3d.geometry.Image(np.ascontiguousarray(np.repeat(g[..., None], 3, axis=2)))
-        dd = o3d.geometry.Image(np.ascontiguousarray(d.astype(np.float32)))
-        return o3d.geometry.RGBDImage.create_from_color_and_depth(c, dd, depth_scale=1.0, depth_trunc=4.0,
-                                                                   convert_rgb_to_intensity=True)
-
-    poses, pose, prev, vel = {}, np.eye(4), None, np.eye(4)
-    ms, fails = [], 0
-    for f, g in list(zip(frames, greys))[::stride]:
+    pose, prev, vel = np.eye(4), None, np.eye(4)
+    for key, grey, depth in items:
         t0 = time.perf_counter()
-        cur = rgbd(g, f["depth"])
+        c = o3d.geometry.Image(np.ascontiguousarray(np.repeat(grey[..., None], 3, axis=2)))
+        d = o3d.geometry.Image(np.ascontiguousarray(depth.astype(np.float32)))
+        cur = o3d.geometry.RGBDImage.create_from_color_and_depth(c, d, depth_scale=1.0, depth_trunc=depth_trunc,
+                                                                 convert_rgb_to_intensity=True)
+        ok = True
         if prev is not None:
             ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(cur, prev, pin, vel, jac, opt)
             if ok:
                 vel = np.asarray(T)
-            else:
-                fails += 1
-            pose = pose @ vel  # prev_from_cur
-        poses[f["index"]] = pose.copy()
+            pose = pose @ vel  # world_from_prev @ prev_from_cur
         prev = cur
-        ms.append((time.perf_counter() - t0) * 1000.0)
+        yield key, pose.copy(), bool(ok), time.perf_counter() - t0
+
+
+def run_open3d_odometry(frames: list[dict], greys: list[np.ndarray], intr: Intrinsics, stride: int = 1) -> dict:
+    """Open3D's RGB-D odometry (:func:`open3d_odometry_chain`) over the bench's decoded frames."""
+    items = ((f["index"], g, f["depth"]) for f, g in list(zip(frames, greys))[::stride])
+    poses, ms, fails = {}, [], 0
+    for key, pose, ok, secs in open3d_odometry_chain(items, intr):
+        poses[key] = pose
+        ms.append(secs * 1000.0)
+        fails += not ok
     return {"poses": poses, "ms": float(np.mean(ms)), "share": 1.0 - fails / max(1, len(poses)), "segments": 1,
             "lost": fails, "relocalised": 0, "depth_carried": 0}
 
