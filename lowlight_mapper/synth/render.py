@@ -42,7 +42,7 @@ import numpy as np
 from ..geometry import Intrinsics
 from .darken import DarkenParams, _linear_to_u8_lut, encode, sensor
 from .site import Site
-from .textures import TextureAtlas
+from .textures import TextureAtlas, bilinear_rows
 
 log = logging.getLogger(__name__)
 
@@ -507,14 +507,7 @@ class Renderer:
         idx += y0 * nu
         idx += x0
         idx += back * np.int64(self._lm_n)
-        fx = x[:, None]
-        top = np.take(lm, idx, axis=0)
-        top += (np.take(lm, idx + 1, axis=0) - top) * fx
-        idx += nu
-        bot = np.take(lm, idx, axis=0)
-        bot += (np.take(lm, idx + 1, axis=0) - bot) * fx
-        top += (bot - top) * y[:, None]
-        return top
+        return bilinear_rows(lm, idx, nu, x, y)
 
     def irradiance(self, world_from_cam: np.ndarray, time_s: float = 0.0) -> np.ndarray:
         """(P, 3) irradiance (ambient + baked lamps with shadows) at the surface each pixel sees, on its side."""

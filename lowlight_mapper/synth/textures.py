@@ -199,6 +199,24 @@ def _pack(rgb: np.ndarray) -> np.ndarray:
     return (q[..., 0] | (q[..., 1] << 8) | (q[..., 2] << 16) | np.uint32(255 << 24)).reshape(-1)
 
 
+def bilinear_rows(table: np.ndarray, idx: np.ndarray, stride, fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
+    """Bilinear samples ``(P, C)`` from a texel table stored as rows ``(N, C)`` (texture atlas, light maps).
+
+    ``idx``: flat row of each sample's top-left texel (modified in place); ``stride``: the row
+    stride of its tile (per sample or one value); ``fx``, ``fy``: the fractional offsets in [0, 1).
+    """
+    fx = fx[:, None]
+    top = np.take(table, idx, axis=0)
+    top += (np.take(table, idx + 1, axis=0) - top) * fx
+    idx += stride
+    bot = np.take(table, idx, axis=0)
+    bot += (np.take(table, idx + 1, axis=0) - bot) * fx
+    bot -= top
+    bot *= fy[:, None]
+    top += bot
+    return top
+
+
 @dataclass
 class TextureAtlas:
     """All material tiles with mip-maps in one flat atlas; ``sample`` is the per-pixel lookup."""
@@ -275,16 +293,7 @@ class TextureAtlas:
         idx = np.take(base, ml)
         idx += y0 * st
         idx += x0
-        fx = x[:, None]
-        top = np.take(atlas, idx, axis=0)
-        top += (np.take(atlas, idx + 1, axis=0) - top) * fx
-        idx += st
-        bot = np.take(atlas, idx, axis=0)
-        bot += (np.take(atlas, idx + 1, axis=0) - bot) * fx
-        bot -= top
-        bot *= y[:, None]
-        top += bot
-        return top
+        return bilinear_rows(atlas, idx, st, x, y)
 
     @property
     def padded(self):
