@@ -27,7 +27,7 @@ import numpy as np
 from ..geometry import invert_pose
 from .colmap import build_reconstruction
 from .config import RefineConfig
-from .loops import Loop, SparseDepth, detect_loops, loop_edges_consistent
+from .loops import Loop, SparseDepth, detect_loops, loop_edges_consistent, loop_scale
 from .trackdir import TrackData
 
 log = logging.getLogger(__name__)
@@ -129,14 +129,7 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
 
 def _scale_ratio(lp: Loop, data: TrackData, depth_at: SparseDepth, moving_is_b: bool) -> float:
     """Monocular: scale of the placed segment over the moving one, from the loop points' depths in both."""
-    Xa = data.intrinsics.backproject(lp.uv_a, lp.depth_a)
-    b_from_a = invert_pose(lp.a_from_b)
-    zb_in_a_scale = (Xa @ b_from_a[:3, :3].T + b_from_a[:3, 3])[:, 2]
-    zb_own = depth_at(lp.kf_b, lp.uv_b)
-    ok = (zb_own > 0) & (zb_in_a_scale > 0)
-    if ok.sum() < 5:
-        return 1.0
-    r = float(np.median(zb_in_a_scale[ok] / zb_own[ok]))  # a's scale / b's scale
+    r = loop_scale(lp, data.intrinsics, depth_at)  # a's scale / b's scale
     return r if moving_is_b else 1.0 / r
 
 
