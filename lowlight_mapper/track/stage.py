@@ -63,10 +63,10 @@ def run_tracker(tracker: TrackerBase, frames: Iterable[tuple[int, float, np.ndar
 
 def enhanced_frames(seq, enhancer, use_depth: bool = True, batch_size: int = 8):
     """Grey enhanced on the fly by ``enhancer`` (``enhance.api.Enhancer``), depth from the recording."""
-    from ..enhance.stage import enhance_frames
+    from ..enhance.stage import enhance_grey_frames
 
     enhancer.reset()
-    for fr, grey, _color, _ms in enhance_frames(enhancer, (f for f in seq), batch_size):
+    for fr, grey, _ms in enhance_grey_frames(enhancer, (f for f in seq), batch_size):
         yield fr.index, fr.timestamp, grey, (fr.depth_m if use_depth else None)
 
 
