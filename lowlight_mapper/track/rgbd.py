@@ -136,7 +136,7 @@ class RGBDTracker(TrackerBase):
         geometry does not constrain (a flat wall) keep the constant-velocity prediction instead of
         sliding.
         """
-        from ..geometry import so3_exp
+        from ..geometry import make_pose, so3_exp
 
         cfg = self.cfg
         step = 4 if depth_m.shape[1] >= 480 else 2
@@ -186,10 +186,7 @@ class RGBDTracker(TrackerBase):
                 dx = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
                 return None, fit
-            dT = np.eye(4)
-            dT[:3, :3] = so3_exp(dx[:3])
-            dT[:3, 3] = dx[3:]
-            T = dT @ T
+            T = make_pose(so3_exp(dx[:3]), dx[3:]) @ T
             xi_acc += dx
             if np.linalg.norm(dx[:3]) < 1e-5 and np.linalg.norm(dx[3:]) < 1e-5:
                 break

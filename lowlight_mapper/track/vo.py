@@ -175,7 +175,7 @@ def refine_pose_rgbd(K: np.ndarray, obj: np.ndarray, img: np.ndarray, depth_m: n
     perturbation of ``cam_from_world``. Returns the refined ``world_from_cam`` (the input when the
     system is degenerate).
     """
-    from ..geometry import so3_exp
+    from ..geometry import make_pose, so3_exp
 
     T = invert_pose(world_from_cam)  # cam_from_world
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -211,10 +211,7 @@ def refine_pose_rgbd(K: np.ndarray, obj: np.ndarray, img: np.ndarray, depth_m: n
             break
         if not np.all(np.isfinite(dx)):
             break
-        dT = np.eye(4)
-        dT[:3, :3] = so3_exp(dx[:3])
-        dT[:3, 3] = dx[3:]
-        T = dT @ T
+        T = make_pose(so3_exp(dx[:3]), dx[3:]) @ T
         if np.linalg.norm(dx) < 1e-7:
             break
     return invert_pose(T)
