@@ -92,3 +92,23 @@ def test_convert_mono_to_7scenes_stays_mono(shared_data, tmp_path, capsys):
     assert f.depth_m is None and np.array_equal(f.grey_u8, src[9].grey_u8)
     np.testing.assert_allclose(seq.timestamps, src.timestamps, atol=5e-7)
     np.testing.assert_allclose(f.world_from_cam_gt, src[9].world_from_cam_gt, atol=1e-8)
+
+
+def test_written_7scenes_folder_is_not_registered_twice(shared_data, tmp_path, capsys):
+    """A 7-Scenes folder this project wrote holds depth already in the colour camera: reading it back
+    with the sevenscenes recipe (colour 525 / depth 585) must give the same depth and truth, not
+    register them a second time."""
+    root = need_data(shared_data, "redkitchen_0000_0499")
+    out = tmp_path / "s7"
+    rc, _, err = _cli(capsys, "convert", str(root), str(out), "--format", "7scenes", "--recipe", "sevenscenes",
+                      "--set", "reader.stop=5")
+    assert rc == 0, err
+    assert (out / "depth-registered-to-color.txt").is_file()
+    src = open_sequence(root, load_recipe("sevenscenes", ["reader.stop=5"]))
+    back = open_sequence(out, load_recipe("sevenscenes"))
+    assert len(back) == 5 and back.intrinsics.fx == 525.0
+    assert src.extra["depth_registered"] and not back.extra["depth_registered"]
+    for i in range(5):
+        a, b = src[i], back[i]
+        assert np.array_equal(np.rint(a.depth_m * 1000), np.rint(b.depth_m * 1000))
+        np.testing.assert_allclose(a.world_from_cam_gt, b.world_from_cam_gt, atol=1e-8)

@@ -28,6 +28,7 @@ from .common import camera_intrinsics, check_increasing, image_size, read_image,
 
 log = logging.getLogger(__name__)
 
+WRITTEN_MARKER = "depth-registered-to-color.txt"  # written beside the frames by write_sevenscenes_folder
 _FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(png|jpg|jpeg)$", re.IGNORECASE)
 DEPTH_SCALE = 0.001
 
@@ -155,6 +156,16 @@ class SevenScenesSequence(Sequence):
                              float(camera.depth_cx) if camera is not None and camera.depth_cx is not None else base_d.cx,
                              float(camera.depth_cy) if camera is not None and camera.depth_cy is not None else base_d.cy)
         baseline = float(camera.depth_to_color_x_m) if camera is not None else 0.0
+        if (root / WRITTEN_MARKER).is_file():
+            # written by this project (``write_sevenscenes_folder``): depth is already in the colour
+            # camera of camera-intrinsics.txt and the poses are the colour camera's; registering again
+            # would move depth and truth a second time
+            if K_file is not None:
+                K_depth = K_file
+            else:
+                K_depth = K_color
+            baseline = 0.0
+            log.info("%s: depth already registered to colour (%s): not registered again", root, WRITTEN_MARKER)
         differs = (K_depth.undistorted() != K_color.undistorted()) or baseline != 0.0
         self.registered = bool((reader.register_depth if reader is not None else True) and differs)
         # colour camera centre sits at +baseline along the depth camera's x axis
@@ -223,6 +234,9 @@ def write_sevenscenes_folder(frames, out_dir: Path, intrinsics: Intrinsics, prog
     out_dir.mkdir(parents=True, exist_ok=True)
     k = intrinsics
     np.savetxt(out_dir / "camera-intrinsics.txt", k.K, fmt="%.18e")
+    (out_dir / WRITTEN_MARKER).write_text(
+        "# lowlight_mapper: depth.png is in the colour camera of camera-intrinsics.txt and pose.txt are that\n"
+        "# camera's poses; readers must not register depth into the colour camera again\n")
     times, n, last_t = [], 0, None
     for f in progress(frames, total=n_frames, desc=progress_desc):
         t = float(f.timestamp)
