@@ -19,6 +19,19 @@ def register(sub) -> None:
                    help="Eq. 6 weights (paper: 0.01 50 100); 0 removes a loss")
     p.add_argument("--fast-fraction", type=float, default=0.5,
                    help="share of steps that train the downscaled-map fast path (default 0.5)")
+    p.add_argument("--darken", type=float, default=0.0, metavar="P",
+                   help="share of crops darkened with the project's low-light camera model (synth.darken: "
+                        "linear exposure, Poisson-Gaussian noise, vignetting); 0 = plain crops (paper; default)")
+    p.add_argument("--darken-exposure", type=float, nargs=2, default=[0.008, 0.15], metavar=("LO", "HI"),
+                   help="linear exposure range of darkened crops, drawn log-uniformly (default 0.008 0.15: "
+                        "very_dark is 0.012, dim 0.12)")
+    p.add_argument("--content-target", choices=["clean", "input"], default="clean",
+                   help="what the information-difference loss compares a darkened crop's output with: the same "
+                        "crop darkened without sensor noise (clean, default) or the noisy input (input)")
+    p.add_argument("--content-features", choices=["relative", "absolute"], default="relative",
+                   help="built-in content features: derivative filters on the image divided by its local mean "
+                        "(relative, gain-invariant; default) or on the image itself (absolute, like VGG's: a gain "
+                        "and amplified noise change them)")
     p.add_argument("--resume", default=None, help="checkpoint to continue from (OUT.ckpt of an earlier run)")
     p.add_argument("--vgg", default=None, metavar="WEIGHTS.pth",
                    help="torchvision VGG-16 state dict for the information-difference loss "
@@ -42,7 +55,9 @@ def run(args) -> int:
     cfg = TrainConfig(steps=args.steps, crop=args.crop, batch=args.batch, lr=args.lr, seed=args.seed,
                       iterations=args.iterations, update=args.update, exposure_level=args.exposure,
                       w_idl=args.weights[0], w_ecl=args.weights[1], w_isl=args.weights[2], vgg=args.vgg,
-                      fast_fraction=args.fast_fraction, checkpoint_every=args.checkpoint_every, device=args.device)
+                      fast_fraction=args.fast_fraction, checkpoint_every=args.checkpoint_every, device=args.device,
+                      darken=args.darken, darken_exposure=tuple(args.darken_exposure),
+                      content_target=args.content_target, content_features=args.content_features)
     try:
         cfg.validate()
     except ValueError as e:

@@ -58,13 +58,16 @@ class StructureFeatures(nn.Module):
     """Built-in ``V`` for Eq. 3: fixed derivative filters on locally mean-normalised images.
 
     ``forward(image (B, 1, H, W) in [0, 1]) -> list of (B, 3, h, w)`` feature maps (one per
-    scale). Responses are scaled by ``scale`` (default 100) so that their squared differences have
+    scale). ``local_norm=False`` drops the division by the local mean (responses ``scale * r / eps``,
+    absolute like VGG's, so a gain scales them and amplified noise shows). Responses are scaled by ``scale`` (default 100) so that their squared differences have
     a magnitude comparable to VGG relu3_3 feature differences, for which the paper's weight 0.01
     was chosen.
     """
 
-    def __init__(self, scales: tuple[int, ...] = (1, 2, 4), window: int = 7, eps: float = 0.01, scale: float = 100.0):
+    def __init__(self, scales: tuple[int, ...] = (1, 2, 4), window: int = 7, eps: float = 0.01, scale: float = 100.0,
+                 local_norm: bool = True):
         super().__init__()
+        self.local_norm = local_norm
         sx = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
         lap = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]]) / 4.0
         bank = torch.stack([sx, sx.t(), lap])[:, None]  # (3, 1, 3, 3)
@@ -78,8 +81,11 @@ class StructureFeatures(nn.Module):
         out = []
         for s in self.scales:
             x = F.avg_pool2d(image, s) if s > 1 else image
-            mu = F.avg_pool2d(F.pad(x, [self.window // 2] * 4, mode="replicate"), self.window, stride=1)
             r = F.conv2d(F.pad(x, [1, 1, 1, 1], mode="replicate"), self.bank)
+            if not self.local_norm:  # absolute responses (like VGG's: a gain scales them)
+                out.append(self.scale * r / self.eps)
+                continue
+            mu = F.avg_pool2d(F.pad(x, [self.window // 2] * 4, mode="replicate"), self.window, stride=1)
             out.append(self.scale * r / (mu + self.eps))
         return out
 
