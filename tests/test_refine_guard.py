@@ -169,3 +169,38 @@ def test_sparse_cloud_has_grey_colours(tmp_path):
     st = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert st["points_coloured"] == rec.num_points3D() == len(cols) > 100
     assert np.all(cols[:, 0] == cols[:, 1]) and cols.mean() > 20 and cols.std() > 5  # grey, from the texture
+
+
+def test_camera_check_keeps_the_vo_when_the_focal_length_is_off(tmp_path):
+    """A track folder whose camera is 3 % off in focal length (the tracks were made with the true one):
+    the self-calibration check sees it, keeps the VO poses and reports the focal the data prefer;
+    with the true camera the check passes and the refinement is kept."""
+    import dataclasses
+
+    from lowlight_mapper.refine.trackdir import write_track_dir
+
+    syn = make_synthetic_track(n_frames=150, mode="rgbd", seed=5, laps=0.8, drift_trans=0.006)
+    true = syn.data.intrinsics
+    good_dir = syn.write(tmp_path / "good")
+    wrong = dataclasses.replace(true, fx=true.fx * 1.03, fy=true.fy * 1.03)
+    bad_dir = write_track_dir(dataclasses.replace(syn.data, intrinsics=wrong), tmp_path / "bad")
+    cfg = RefineConfig(loop_closure=False)
+    refine_stage(cfg, None, None, good_dir, tmp_path / "out_good")
+    refine_stage(cfg, None, None, bad_dir, tmp_path / "out_bad")
+    sg = json.loads((tmp_path / "out_good" / "stats.json").read_text())["safeguard"]
+    sb = json.loads((tmp_path / "out_bad" / "stats.json").read_text())["safeguard"]
+    assert sg["decision"] == "accepted" and sg["camera"]["ok"]
+    assert sg["camera"]["border_shift_px"] < sg["camera"]["limit_px"]
+    assert sb["decision"] == "camera_rejected" and not sb["camera"]["ok"]
+    assert sb["camera"]["border_shift_px"] > 2 * sb["camera"]["limit_px"]
+    assert sb["camera"]["fx_fit"] == pytest.approx(true.fx, rel=0.01)  # the data's focal, not the given one
+    vo = syn.data.trajectory
+    kept = Trajectory.read_tum(tmp_path / "out_bad" / "trajectory.tum")
+    np.testing.assert_allclose(kept.world_from_cam, vo.world_from_cam, atol=1e-9)
+    good = Trajectory.read_tum(tmp_path / "out_good" / "trajectory.tum")
+    assert _ate(good, syn.groundtruth) < 0.6 * _ate(vo, syn.groundtruth)
+    # switched off, the BA runs on the wrong camera
+    refine_stage(dataclasses.replace(cfg, camera_check=False), None, None, bad_dir, tmp_path / "out_off")
+    assert json.loads((tmp_path / "out_off" / "stats.json").read_text())["safeguard"]["decision"] != "camera_rejected"
+    with pytest.raises(ValueError):
+        RefineConfig(camera_check_sigmas=0).validate()

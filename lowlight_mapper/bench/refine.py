@@ -15,7 +15,8 @@ Sequences:
   a dark one, as ``lowlight-mapper darken --schedule dim-to-dark``).
 
 Our refine rows name the safeguard's decision (``accepted``; ``loops_rejected``; ``vo_kept``:
-the refinement fitted held-out tracks worse than the VO, so the VO poses were kept).
+the refinement fitted held-out tracks worse than the VO, so the VO poses were kept; ``camera_rejected``: the
+focal-length self-calibration says the camera model is off, the VO poses were kept).
 
 Per row: frames, share of frames (COLMAP: mapped images) with a pose, ATE after Sim(3) and SE(3)
 alignment (cm), the Sim(3) scale, seconds per frame and in total. Times are wall-clock on this
@@ -127,9 +128,9 @@ def _ours(seq, recipe, frames, work: Path) -> tuple[Trajectory, Trajectory, dict
     from ..track.stage import track_stage
 
     track_dir, refine_dir = work / "20_track", work / "30_refine"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     track_stage(recipe.track, seq, frames, track_dir)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     loop_frames = frames
     if loop_frames is None:  # loop closure looks at the keyframes' grey images
         z = np.load(track_dir / "tracks.npz")
@@ -138,11 +139,12 @@ def _ours(seq, recipe, frames, work: Path) -> tuple[Trajectory, Trajectory, dict
                 fr = seq[int(f)]
                 fs.write(int(f), fr.timestamp, fr.grey_u8)
         loop_frames = FrameStore(work / "kf_frames")
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     refine_stage(recipe.refine, seq, loop_frames, track_dir, refine_dir)
-    t3 = time.perf_counter()
+    t3, c3 = time.perf_counter(), time.process_time()
     return (Trajectory.read_tum(track_dir / "trajectory.tum"), Trajectory.read_tum(refine_dir / "trajectory.tum"),
-            {"track_s": t1 - t0, "refine_s": t3 - t2, "decision": _decision(refine_dir)})
+            {"track_s": t1 - t0, "refine_s": t3 - t2, "track_cpu": c1 - c0, "refine_cpu": c3 - c2,
+             "decision": _decision(refine_dir)})
 
 
 def _room(table: Table, work: Path, quick: bool) -> None:
@@ -192,7 +194,13 @@ def _speed(table: Table, work: Path) -> None:
               100.0, r[0], r[1], r[2], r[4], dt / len(gt), dt)
 
 
-def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, schedule: str | None = None) -> None:
+TIME_COLUMNS = ["sequence", "frames", "ours refine s/frame", "ours total s/frame", "COLMAP s/frame of sequence",
+                "COLMAP s/mapped image", "ratio COLMAP seq / ours refine", "ratio COLMAP seq / ours total",
+                "ratio COLMAP mapped / ours total", "ours refine CPU s", "ours total CPU s", "COLMAP CPU s"]
+
+
+def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, schedule: str | None = None,
+             times: Table | None = None) -> None:
     from ..config import load_recipe
     from ..io.framestore import FrameStore
     from ..io.open import open_sequence
@@ -213,12 +221,14 @@ def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, sche
 
             params = params_for_level("dark")
             darken_sequence(seq, dpath, params if schedule is None else replace(params, schedule=schedule))
-        seq = open_sequence(dpath, recipe)
+        # the darkened folder holds depth already registered into colour (fx 525) and colour-camera truth:
+        # reading it with the recipe's registration would register (and shift the truth) a second time
+        seq = open_sequence(dpath, load_recipe("sevenscenes", [f"reader.stop={n}", "reader.register_depth=false"]))
         from ..enhance.stage import enhance_stage
 
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         enhance_stage(recipe.enhance, seq, sub / "10_enhance")
-        enh_s = time.perf_counter() - t
+        enh_s, enh_cpu = time.perf_counter() - t, time.process_time() - c
         frames = FrameStore(sub / "10_enhance" / "frames")
     gt = seq.groundtruth
     vo, ref, tm = _ours(seq, recipe, frames, sub)
@@ -231,7 +241,9 @@ def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, sche
     table.add(name, "ours: " + ("enhance + " if dark else "") + "VO + refine" + tm["decision"], nf, 100 * r[3] / nf,
               r[0], r[1], r[2], r[4], tot / nf, tot)
     grey = [(fr.index, fr.timestamp, fr.grey_u8) for fr in seq]
+    c = time.process_time()
     traj, info = colmap_peer(grey, seq.intrinsics, sub / "colmap", step=3)
+    colmap_cpu = time.process_time() - c
     if len(traj) >= 3:
         c = _ate(traj, gt)
         c_ate = (c[0], c[1], c[2], None)  # COLMAP's poses are every 3rd frame: no 20-frame RPE beside ours
@@ -240,6 +252,13 @@ def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, sche
     table.add(name, "COLMAP (every 3rd frame" + (", dark" if dark else "") + ")", info["images"],
               100 * info["registered"] / max(info["images"], 1), *c_ate, info["seconds"] / max(info["images"], 1),
               info["seconds"])
+    if times is not None:
+        ref_f, tot_f = tm["refine_s"] / nf, tot / nf
+        col_f = info["seconds"] / nf
+        col_m = info["seconds"] / info["registered"] if info["registered"] else None
+        cpu_tot = tm["track_cpu"] + tm["refine_cpu"] + (enh_cpu if dark else 0.0)
+        times.add(name, nf, ref_f, tot_f, col_f, col_m, col_f / ref_f, col_f / tot_f,
+                  (col_m / tot_f) if col_m else None, tm["refine_cpu"], cpu_tot, colmap_cpu)
     seq.close()
 
 
@@ -250,18 +269,19 @@ def run(args) -> list[Table]:
     work = Path(getattr(args, "out", "bench_results")) / "refine_work"
     work.mkdir(parents=True, exist_ok=True)
     table = Table("Refinement vs COLMAP: trajectory accuracy and time", COLUMNS)
+    times = Table("Time per frame, like for like (same invocation): ours vs COLMAP", TIME_COLUMNS)
     _room(table, work, quick)
     if not quick:
         _speed(table, work)
     data = shared_data_dir(getattr(args, "data", None))
     if data is not None and (data / "redkitchen_0000_0499").is_dir():
-        _kitchen(table, data, work, quick, dark=False)
+        _kitchen(table, data, work, quick, dark=False, times=times)
         try:
             import importlib
 
             importlib.import_module("lowlight_mapper.synth.darken")
-            _kitchen(table, data, work, quick, dark=True)
-            _kitchen(table, data, work, quick, dark=True, schedule="dim-to-dark")
+            _kitchen(table, data, work, quick, dark=True, times=times)
+            _kitchen(table, data, work, quick, dark=True, schedule="dim-to-dark", times=times)
         except ImportError as e:
             table.notes.append(f"redkitchen dark skipped: {e}")
     else:
@@ -270,5 +290,11 @@ def run(args) -> list[Table]:
                        "(a few cm accurate). s/frame: wall time over all frames of the sequence (COLMAP: over the "
                        "images it was given). Ours includes tracking (and enhancement for dark). RPE 20: RMS error "
                        "of the 20-frame motion (cm, Sim(3) scale applied): local accuracy, which the truth's own "
-                       "errors affect less than ATE. [decision]: the refine safeguard's verdict.")
-    return [table]
+                       "errors affect less than ATE. [decision]: the refine safeguard's verdict (camera_rejected: "
+                       "the focal-length self-calibration moved the camera model beyond the tracks' noise, the VO "
+                       "poses are kept).")
+    times.notes.append("Wall seconds over all frames of the sequence (ours: refine only; total = enhancement (dark) + "
+                       "tracking + refinement), COLMAP (SIFT + sequential matching + incremental mapping on every 3rd "
+                       "frame) per frame of the sequence and per image it mapped; ratio > 1: ours is cheaper. CPU "
+                       "seconds (this process) beside them: COLMAP's extraction and matching use several threads.")
+    return [table, times] if times.rows else [table]

@@ -52,6 +52,10 @@ class RefineConfig:
     holdout_fraction: float = 0.05  # share of tracks kept out of BA to judge it (0: no held-out check)
     holdout_tolerance: float = 0.02  # refined poses may fit the held-out tracks at most this much (relative) worse
     max_step_change_sigmas: float = 5.0  # a keyframe step may change by at most this many VO sigmas (pgo_sigma_m/deg)
+    camera_check: bool = True  # RGB-D: after BA, free the focal length once (self-calibration); if the data move it so far that
+    # image points at the border shift by more than camera_check_sigmas x the tracks' noise, the camera model is wrong
+    # (e.g. 7-Scenes' assumed fx = 525: the kitchens ask for 530-537) and the VO poses are kept (decision camera_rejected)
+    camera_check_sigmas: float = 3.0
     # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
     incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written
@@ -79,6 +83,8 @@ class RefineConfig:
             raise ValueError("loop_query_skip must be >= 0 and loop_min_overlap in [0, 1]")
         if not 0 <= self.holdout_fraction < 0.5 or self.holdout_tolerance < 0 or not self.max_step_change_sigmas > 0:
             raise ValueError("holdout_fraction in [0, 0.5), holdout_tolerance >= 0, max_step_change_sigmas > 0 needed")
+        if not self.camera_check_sigmas > 0:
+            raise ValueError(f"camera_check_sigmas must be > 0, got {self.camera_check_sigmas}")
         if self.threads == 0 or self.threads < -1:
             raise ValueError(f"threads must be >= 1 or -1 (all cores), got {self.threads}")
         if not self.function_tolerance >= 0 or self.loop_search_radius < 0 or self.loop_drift_fraction < 0:

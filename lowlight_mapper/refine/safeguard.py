@@ -17,6 +17,17 @@ that BA does not optimise:
   refinement tore the trajectory somewhere (drift correction spreads over many steps and stays far
   below that).
 
+* **Camera model** (RGB-D, :func:`camera_check`). Bundle adjustment over long keyframe baselines
+  is only as good as the camera model; the VO, which registers each frame to nearby keyframes
+  with dense depth, is much less sensitive to a wrong focal length. After BA the focal lengths are
+  freed once (a short self-calibration BA on a copy). If the data move them so far that a point at
+  the image border shifts by more than ``cfg.camera_check_sigmas`` times the tracks' own noise
+  (robust spread of the reprojection residuals), the model is rejected and the VO poses are kept
+  (``camera_rejected``; the focal lengths the data prefer are in ``stats.json``). Measured: the
+  7-Scenes kitchen with the conventional fx = 525 asks for 530-537 (3-6 px at the border, noise
+  0.4 px) and BA there raised ATE on every variant (lit, dark, dim-to-dark; 0.04-0.9 cm); the
+  synthetic recordings, whose intrinsics are exact, move by under 1 px and BA lowers ATE there.
+
 :func:`judge` compares, the stage acts: a refinement with loops that fails is redone without
 them; one without loops that fails leaves the VO poses in place. The verdict and the numbers go to
 ``stats.json`` (``safeguard``).
@@ -142,3 +153,77 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
 
 
 __all__ = ["holdout_mask", "track_consistency", "step_changes", "judge"]
+
+
+def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000) -> dict:
+    """Self-calibration test of the camera model on a bundle-adjusted reconstruction (see the module docstring).
+
+    Frees fx, fy of camera 1 in a short BA on a copy of ``rec``; returns ``{"ok", "fx_fit", "fy_fit",
+    "border_shift_px", "noise_px", "limit_px"}``. ``noise_px`` is the robust (MAD) per-axis spread of
+    the real camera's reprojection residuals in ``rec``. Problems with more than ``max_observations``
+    observations (virtual depth ones included) use every k-th point for the trial.
+    """
+    import dataclasses
+
+    import pycolmap
+
+    from .colmap import CAMERA_ID, bundle_adjust
+
+    cam = rec.camera(CAMERA_ID)
+    fx, fy = float(cam.params[0]), float(cam.params[1])
+    noise = _residual_noise_px(rec, num_keyframes)
+    trial = pycolmap.Reconstruction(rec)
+    n_obs = int(trial.compute_num_observations())
+    if n_obs > max_observations:  # large problems: every k-th point is plenty to fix two focal lengths
+        k = int(np.ceil(n_obs / max_observations))
+        for n, pid in enumerate(sorted(trial.point3D_ids())):
+            if n % k:
+                trial.delete_point3D(pid)
+    c2 = dataclasses.replace(cfg, refine_intrinsics=True, ba_rounds=1, max_iterations=min(cfg.max_iterations, 6))
+    bundle_adjust(trial, c2)
+    p = trial.camera(CAMERA_ID).params
+    fx2, fy2 = float(p[0]), float(p[1])
+    shift = max(abs(fx2 / fx - 1.0) * cam.width / 2.0, abs(fy2 / fy - 1.0) * cam.height / 2.0)
+    limit = cfg.camera_check_sigmas * noise
+    conclusive = bool(np.isfinite(shift) and np.isfinite(limit))  # no residuals / a failed trial: cannot reject
+    out = {"ok": bool(shift <= limit) if conclusive else True, "fx_fit": fx2, "fy_fit": fy2,
+           "border_shift_px": float(shift), "noise_px": float(noise), "limit_px": float(limit),
+           "conclusive": conclusive}
+    log.info("camera check: the data prefer fx %.1f fy %.1f (given %.1f %.1f): %.2f px at the border, limit %.2f px",
+             fx2, fy2, fx, fy, shift, limit)
+    return out
+
+
+def _residual_noise_px(rec, num_keyframes: int) -> float:
+    """Robust per-axis spread (1.4826 x MAD) of the reprojection residuals of images 1..K (the real camera)."""
+    from .colmap import CAMERA_ID, _image_cam_from_world, _project, rec_elements
+
+    E = rec_elements.get(id(rec))
+    if E is not None and len(E["pid"]):  # vectorised over the element index of the build
+        real = E["image"] <= num_keyframes
+        alive = np.array([rec.exists_point3D(int(p)) for p in np.unique(E["pid"][real])])
+        if alive.all():
+            cam = rec.camera(CAMERA_ID)
+            intr = Intrinsics(cam.width, cam.height, *[float(v) for v in cam.params[:4]])
+            imgs, inv_img = np.unique(E["image"][real], return_inverse=True)
+            pids, inv_pid = np.unique(E["pid"][real], return_inverse=True)
+            xyz = np.array([rec.point3D(int(p)).xyz for p in pids]).reshape(-1, 3)
+            uv, z = _project(intr, _image_cam_from_world(rec, imgs)[inv_img], xyz[inv_pid])
+            r = (uv - E["uv"][real])[z > 1e-6].ravel()
+            return float(1.4826 * np.median(np.abs(r - np.median(r)))) if len(r) else float("nan")
+    res = []
+    for pid in rec.point3D_ids():
+        p = rec.point3D(pid)
+        for el in p.track.elements:
+            if el.image_id > num_keyframes:
+                continue
+            img = rec.image(el.image_id)
+            cam = rec.camera(img.camera_id)
+            uv = cam.img_from_cam(img.cam_from_world() * p.xyz)
+            if uv is None:
+                continue
+            res.append(np.asarray(uv, np.float64).ravel()[:2] - img.points2D[el.point2D_idx].xy)
+    if not res:
+        return float("nan")
+    r = np.concatenate(res)
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))

@@ -12,8 +12,10 @@ Steps (each logged and counted in ``stats.json``):
    tracks, bundle-adjusted: RGB-D with depth as virtual stereo residuals (metric scale;
    ``rgbd_scale: priors`` uses pose priors at the VO positions). ``ba_before_loops`` adds a BA
    before the loop search (the old two-BA flow);
-4b. safeguard (:mod:`.safeguard`): held-out tracks and step changes judge the result against the
-   VO; failing with loops -> redone without them; failing without -> the VO poses are kept;
+4b. safeguard (:mod:`.safeguard`): RGB-D: a focal-length self-calibration tests the camera model
+   (rejected -> the VO poses are kept, ``camera_rejected``); held-out tracks and step changes judge
+   the result against the VO; failing with loops -> redone without them; failing without -> the VO
+   poses are kept;
 5. every frame with a VO pose is re-anchored to its neighbouring keyframes (relative VO motion from
    the keyframe before and after, blended by time), so the TSDF uses every frame;
 6. write ``sparse/{cameras,images,points3D}.bin``, ``sparse.ply`` (grey sampled at the
@@ -37,15 +39,15 @@ import numpy as np
 from ..errors import StageError
 from ..geometry import Trajectory, invert_pose
 from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, initialise_points, keyframe_poses,
-                     mean_reprojection_error, virtual_baseline_m)
+                     mean_reprojection_error, virtual_baseline_m, VIRTUAL_CAMERA_ID)
 from .config import RefineConfig
 from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
-from .safeguard import holdout_mask, judge
+from .safeguard import camera_check, holdout_mask, judge
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 2
+STAGE_VERSION = 3  # 3: camera-model check in the safeguard (camera_rejected)
 
 
 def _image_names(data: TrackData) -> list[str]:
@@ -507,8 +509,23 @@ def _json(o):
 def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_poses, rec, st, ba, loops, seg_links):
     """Judge the refinement against the VO (see :mod:`.safeguard`); redo without loops, else keep the VO poses."""
     held = model.held_out()
+    cam = None
+    if cfg.camera_check and not cfg.refine_intrinsics and rec.exists_camera(VIRTUAL_CAMERA_ID):
+        cam = camera_check(cfg, rec, data.num_keyframes)
+        if not cam["ok"]:  # BA on a camera model the data reject: not trusted over the VO (loops or not)
+            log.warning("safeguard: the camera model is off (the tracks prefer fx %.1f fy %.1f, given %.1f %.1f: "
+                        "%.1f px at the border > %.1f px); keeping the VO poses. Set camera.fx/fy or "
+                        "refine.refine_intrinsics to use the bundle adjustment", cam["fx_fit"], cam["fy_fit"],
+                        data.intrinsics.fx, data.intrinsics.fy, cam["border_shift_px"], cam["limit_px"])
+            guard = {"decision": "camera_rejected", "camera": cam, "checks": []}
+            rec3, st3, _ = _build_only(model, kf_vo)
+            ba3 = {"reproj_before_px": ba["reproj_before_px"], "reproj_after_px": mean_reprojection_error(rec3),
+                   "rejected": {k: v for k, v in ba.items() if k != "loop_ba"}}
+            return rec3, st3, ba3, kf_vo.copy(), list(seg_links), guard
     verdict = judge(cfg, data.intrinsics, kf_vo, kf_poses, data.kf_segment, held, intr_refined=_camera_of(rec, data))
     guard = {"decision": "accepted", "checks": [verdict]}
+    if cam is not None:
+        guard["camera"] = cam
     if verdict["ok"]:
         log.info("safeguard: refinement accepted (held-out tracks %.3f -> %.3f px, largest step change %.3f m)",
                  verdict.get("holdout_vo_px", float("nan")), verdict.get("holdout_refined_px", float("nan")),
