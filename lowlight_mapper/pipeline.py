@@ -16,6 +16,15 @@ section(s) and the keys of the stages it reads (the read stage: the digest of th
 of its ground-truth files). An unchanged stage is skipped; a changed parameter reruns that stage
 and every stage after it that reads it; a killed run resumes at the stage it was in.
 
+With ``overlap=True`` (``--overlap``, ``LOWLIGHT_MAPPER_OVERLAP=1``; off by default) 10_enhance
+and 20_track run concurrently when both must run (a thread each): track reads every enhanced frame
+as soon as enhance has written it (:class:`~lowlight_mapper.io.framestore.LiveFrameStore`). Each
+keeps its folder, key, manifest entry and atomic rename (track's folder only after enhance's); the
+files are the same as one after the other. It is off by default: it saved only about 1 s of the
+demo's 18 s on 2 cores, and in one of ~90 overlapped runs the enhanced grey of four frames differed
+by one level in a few hundred pixels (not reproduced, cause unknown; docs/notes/pipeline.md). ``report.json: realtime`` is then the wall time
+from the start of enhance to the end of fuse, not the sum of the stage times.
+
 After the stages, the run directory's top level gets what users look for, each replaced
 atomically: ``trajectory.tum``, ``mesh.ply``, ``mesh.glb``, ``sparse/``, ``report.json`` and
 ``report.html``; and ``recipe.yaml``, the resolved recipe.
@@ -58,15 +67,20 @@ class StageContext:
         self.recipe = recipe
         self.run = run
         self.done: list[str] = []  # stages complete (run or cached) in this invocation, in order
+        self.live: dict[str, Any] = {}  # stage -> its output while it is being written (overlapped stages)
         self._seq = None
+        import threading
+
+        self._seq_lock = threading.Lock()  # overlapped stages (two threads) open the recording once
 
     @property
     def seq(self):
         """The recording as a :class:`~lowlight_mapper.io.base.Sequence` (opened once, lazily)."""
-        if self._seq is None:
-            from .io.open import open_sequence
+        with self._seq_lock:
+            if self._seq is None:
+                from .io.open import open_sequence
 
-            self._seq = open_sequence(self.recording, self.recipe)
+                self._seq = open_sequence(self.recording, self.recipe)
         return self._seq
 
     def dir(self, stage: str) -> Path:
@@ -99,6 +113,11 @@ class Stage:
         module: module holding the stage function; its ``STAGE_VERSION`` (default 1) is the code version.
         applies: ``applies(ctx) -> str | None``: None when the stage runs, else why it does not.
         optional_needs: stages read when present (not applicable ones are left out of the key).
+        streams_to: a later stage that may run concurrently with this one, reading this stage's output
+            as it is written (``ctx.live[name]``, made by ``live``) when both must run.
+        live: ``live(ctx) -> channel`` for ``streams_to``: the reader the consumer gets; the pipeline
+            calls its ``finish()`` when this stage is complete, ``fail(exc)`` when it raised, and
+            ``index`` (waits for the end, raises on failure) before the consumer's folder is kept.
     """
 
     name: str
@@ -109,6 +128,8 @@ class Stage:
     version: int | str | None = None
     applies: Callable[[StageContext], str | None] | None = None
     optional_needs: tuple[str, ...] = ()
+    streams_to: str | None = None
+    live: Callable[[StageContext], Any] | None = None
 
     @property
     def short(self) -> str:
@@ -148,7 +169,17 @@ def _read(ctx: StageContext, out: Path) -> dict:
 
 
 def _enhance(ctx: StageContext, out: Path) -> dict | None:
-    return _stage_fn("lowlight_mapper.enhance.stage", "enhance_stage")(ctx.recipe.enhance, ctx.seq, out)
+    fn = _stage_fn("lowlight_mapper.enhance.stage", "enhance_stage")
+    live = ctx.live.get("10_enhance")
+    if live is not None:
+        return fn(ctx.recipe.enhance, ctx.seq, out, live=live)
+    return fn(ctx.recipe.enhance, ctx.seq, out)
+
+
+def _live_frames(ctx: StageContext):
+    from .io.framestore import LiveFrameStore
+
+    return LiveFrameStore(ctx.dir("10_enhance") / "frames")
 
 
 def _frames(ctx: StageContext):
@@ -159,7 +190,10 @@ def _frames(ctx: StageContext):
 
 def _track(ctx: StageContext, out: Path) -> dict | None:
     fn = _stage_fn("lowlight_mapper.track.stage", "track_stage")
-    return fn(ctx.recipe.track, ctx.seq, _frames(ctx), out)
+    frames = ctx.live.get("10_enhance")  # enhance is still writing them (overlapped), else the complete store
+    if frames is None:
+        frames = _frames(ctx)
+    return fn(ctx.recipe.track, ctx.seq, frames, out)
 
 
 def _refine(ctx: StageContext, out: Path) -> dict | None:
@@ -214,7 +248,8 @@ def _applies_evaluate(ctx: StageContext) -> str | None:
 
 STAGES: list[Stage] = [
     Stage("00_read", ("reader", "camera"), (), _read, version=1),
-    Stage("10_enhance", ("enhance",), ("00_read",), _enhance, module="lowlight_mapper.enhance.stage"),
+    Stage("10_enhance", ("enhance",), ("00_read",), _enhance, module="lowlight_mapper.enhance.stage",
+          streams_to="20_track", live=_live_frames),
     Stage("20_track", ("track",), ("00_read", "10_enhance"), _track, module="lowlight_mapper.track.stage"),
     Stage("30_refine", ("refine",), ("00_read", "10_enhance", "20_track"), _refine,
           module="lowlight_mapper.refine.stage"),
@@ -394,6 +429,7 @@ def run_pipeline(
     stages: list[Stage] | None = None,
     report: bool = True,
     dry_run: bool = False,
+    overlap: bool | None = None,
 ) -> dict:
     """Run (or resume) the pipeline on one recording; returns the summary written to ``report.json``.
 
@@ -410,6 +446,10 @@ def run_pipeline(
         report: write ``report.json`` / ``report.html`` at the end.
         dry_run: run nothing, write nothing but the run folder; return ``{"plan": [{stage, status, why}]}``
             saying which stages would run and why (changed keys of the recipe, code version, inputs).
+        overlap: run a stage and the stage that reads its output concurrently when both must run in this
+            invocation (enhance and track: track reads each enhanced frame as soon as it is written; same
+            files, keys and results as one after the other). Default off (``LOWLIGHT_MAPPER_OVERLAP=1``
+            turns it on).
     """
     from .config import dump_recipe
 
@@ -434,6 +474,8 @@ def run_pipeline(
     if from_name:
         forced |= set(names[names.index(from_name):])
 
+    if overlap is None:
+        overlap = os.environ.get("LOWLIGHT_MAPPER_OVERLAP", "0") not in ("0", "")
     run = RunDir(root)
     t_start = time.perf_counter()
     plan: list[dict] = []
@@ -453,8 +495,26 @@ def run_pipeline(
         ctx = StageContext(recording, rec, run)
         results: dict[str, StageResult] = {}
         not_applicable: dict[str, str] = {}
+
+        def inputs_of(st: Stage, extra: dict[str, StageResult] | None = None) -> dict[str, str]:
+            have = results if not extra else {**results, **extra}
+            inputs = dict(digests) if not st.needs else {}
+            for need in st.needs + st.optional_needs:
+                if need in not_applicable or need not in names:
+                    continue
+                if need in have:
+                    inputs[need] = have[need].key
+                elif need in st.needs:
+                    raise StageError(f"stage {st.name} needs {need}, which did not run")
+            return inputs
+
+        joined: set[str] = set()  # stages already run together with the one before them
         try:
-            for st in stages:
+            for pos, st in enumerate(stages):
+                if st.name in joined:
+                    continue
+                if not dry_run and st.name not in EARLY_STAGES:
+                    warm_later()  # enhance is over: track and refine leave a core idle now and then
                 why = st.applies(ctx) if st.applies else None
                 if why:
                     log.info("stage %s: not applicable (%s)", st.name, why)
@@ -474,14 +534,7 @@ def run_pipeline(
                     results[st.name] = _cached_result(run, st.name)
                     ctx.done.append(st.name)
                     continue
-                inputs = dict(digests) if not st.needs else {}
-                for need in st.needs + st.optional_needs:
-                    if need in not_applicable or need not in names:
-                        continue
-                    if need in results:
-                        inputs[need] = results[need].key
-                    elif need in st.needs:
-                        raise StageError(f"stage {st.name} needs {need}, which did not run")
+                inputs = inputs_of(st)
                 if dry_run:
                     version, cfg = st.code_version(), _section_config(rec, st.sections)
                     status, why = run.explain(st.name, version, cfg, inputs, force=st.name in forced)
@@ -494,6 +547,16 @@ def run_pipeline(
                                      "why": "which later stages apply is known once the recording is read"})
                         break
                     continue
+                partner = None
+                if overlap and not only_name and st.streams_to and st.live is not None:
+                    partner = _overlap_partner(run, ctx, rec, stages, pos, inputs, inputs_of, forced)
+                if partner is not None:
+                    other, other_inputs = partner
+                    res, res_other = _run_overlapped(run, ctx, rec, st, inputs, other, other_inputs, forced)
+                    results[st.name], results[other.name] = res, res_other
+                    ctx.done += [st.name, other.name]
+                    joined.add(other.name)
+                    continue
                 res = run.run_stage(st.name, st.code_version(), _section_config(rec, st.sections), inputs,
                                     lambda tmp, st=st: st.run(ctx, tmp), force=st.name in forced)
                 results[st.name] = res
@@ -503,7 +566,7 @@ def run_pipeline(
         if dry_run:
             return {"run_dir": str(root.resolve()), "recipe": rec.name, "plan": plan}
         published = publish_outputs(root, ctx.done)
-        summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start)
+        summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start, t_start)
         if report:
             atomic_write_json(root / "report.json", summary)
             try:
@@ -515,6 +578,98 @@ def run_pipeline(
                 log.debug("report failure", exc_info=True)
         run.set_meta(finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
     return summary
+
+
+#: the stages during which the warm-import thread holds back :data:`WARM_LATER` (enhance keeps both
+#: cores busy; when it overlaps track, the later imports start as soon as enhance is done)
+EARLY_STAGES = ("00_read", "10_enhance")
+
+
+def _overlap_partner(run: RunDir, ctx: StageContext, rec: Any, stages: list[Stage], pos: int, inputs: dict,
+                     inputs_of: Callable, forced: set[str]) -> tuple[Stage, dict] | None:
+    """The stage to run concurrently with ``stages[pos]`` (its ``streams_to``) and its inputs, or None.
+
+    Only when the consumer is the next stage, applies, and both stages must run now (changed key or
+    forced): a cached producer's output is complete anyway, a cached consumer needs nothing.
+    Both keys are known up front (a key depends on the producer's key, not on its outputs).
+    """
+    st = stages[pos]
+    if pos + 1 >= len(stages) or stages[pos + 1].name != st.streams_to:
+        return None
+    other = stages[pos + 1]
+    if other.applies is not None and other.applies(ctx):
+        return None
+    key = RunDir.stage_key(st.name, st.code_version(), _section_config(rec, st.sections), inputs)
+    if st.name not in forced and run.completed_key(st.name) == key:
+        return None
+    pending = StageResult(st.name, run.stage_dir(st.name), key, False, 0.0, {})
+    other_inputs = inputs_of(other, {st.name: pending})
+    other_key = RunDir.stage_key(other.name, other.code_version(), _section_config(rec, other.sections),
+                                 other_inputs)
+    if other.name not in forced and run.completed_key(other.name) == other_key:
+        return None
+    return other, other_inputs
+
+
+def _run_overlapped(run: RunDir, ctx: StageContext, rec: Any, a: Stage, inputs_a: dict, b: Stage, inputs_b: dict,
+                    forced: set[str]) -> tuple[StageResult, StageResult]:
+    """Run stage ``a`` (a thread) and ``b`` (this thread, which gets Ctrl-C) concurrently.
+
+    ``b`` reads ``a``'s output through ``ctx.live[a.name]`` while ``a`` writes it. Each stage keeps
+    its own folder, key, manifest entry and atomic rename; ``b``'s folder is put in place only after
+    ``a``'s (``b`` waits for ``a`` to finish), so a kill at any moment leaves at most ``a`` complete.
+    A failing ``a`` makes ``b`` fail (its reads raise) and ``a``'s error is raised; a failing ``b``
+    stops ``a`` at its next frame and ``b``'s error is raised. Neither leaves a folder behind.
+    """
+    import threading
+
+    live = a.live(ctx)
+    ctx.live[a.name] = live
+    box: dict[str, Any] = {}
+
+    def produce() -> None:
+        try:
+            box["a"] = run.run_stage(a.name, a.code_version(), _section_config(rec, a.sections), inputs_a,
+                                     lambda tmp: a.run(ctx, tmp), force=a.name in forced,
+                                     extra={"overlapped_with": b.name})
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer and re-raised below
+            box["a_exc"], box["a_stopped"] = e, getattr(live, "cancelled", False)
+            live.fail(e)
+        else:
+            live.finish()
+            if a.name in EARLY_STAGES:
+                warm_later()  # the rest of b leaves a core idle part of the time
+
+    def consume(tmp: Path) -> dict | None:
+        out = b.run(ctx, tmp)
+        live.index  # wait until a's folder is in place (raises when a failed): b is never kept without a
+        return out
+
+    log.info("stages %s and %s run concurrently (%s reads %s's output as it is written)", a.name, b.name, b.name,
+             a.name)
+    th = threading.Thread(target=produce, name=f"stage-{a.short}", daemon=True)
+    th.start()
+    try:
+        res_b = run.run_stage(b.name, b.code_version(), _section_config(rec, b.sections), inputs_b, consume,
+                              force=b.name in forced, extra={"overlapped_with": a.name})
+    except BaseException as e:
+        live.cancel(f"{b.name} failed ({type(e).__name__}: {e})")
+        th.join()
+        if "a_exc" in box and not box["a_stopped"]:
+            raise box["a_exc"] from None  # the cause; b failed because a did
+        raise
+    finally:
+        ctx.live.pop(a.name, None)
+        if not th.is_alive():
+            getattr(live, "close", lambda: None)()
+    th.join()
+    getattr(live, "close", lambda: None)()
+    if "a_exc" in box:  # cannot happen (b waits for a), but never report success without a
+        raise box["a_exc"]
+    if hasattr(live, "wait_s"):
+        log.info("%s waited %.2f s in all for %s's output (%d waits): %s", b.name, live.wait_s, a.name, live.waits,
+                 "it kept up with the writer" if live.wait_s > 0.5 * res_b.seconds else "the reader set the pace")
+    return box["a"], res_b
 
 
 def passive_openmp() -> None:
@@ -535,29 +690,95 @@ def passive_openmp() -> None:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 
-#: what the later stages import, in the order they need it (enhance: torch; track: cv2, matplotlib
-#: for stats.png; refine: pycolmap, scipy; fuse: open3d; export: trimesh)
-WARM_MODULES = ("torch", "cv2", "scipy.sparse.csgraph", "scipy.optimize", "pycolmap", "open3d", "matplotlib.pyplot",
-                "trimesh")
+#: what the stages import, in the order they need it (enhance: torch; track: cv2, matplotlib for
+#: stats.png; refine: scipy, pycolmap); :data:`WARM_LATER` waits for :func:`warm_later` (the pipeline
+#: calls it once enhance is done): imported while enhance runs, they took CPU from it (and from track
+#: beside it); track and refine leave a core idle part of the time
+WARM_MODULES = ("torch", "cv2", "matplotlib.pyplot", "scipy.sparse.csgraph", "scipy.optimize", "pycolmap")
+WARM_LATER = ("open3d", "trimesh")
 _warmed = False
-WARM_STATS: dict = {}  # cpu_s: CPU time of the warm-import thread (it shows in the CPU time of the stage it overlapped)
+_warm_gate = None  # threading.Event: set when the later modules may be imported
+WARM_STATS: dict = {}  # cpu_s: CPU time of the warm-import thread (it shows in the CPU time of the stages it overlapped)
 
 
-def warm_imports(modules: Iterable[str] = WARM_MODULES) -> None:
+def defer_open3d_plotly() -> bool:
+    """Let ``import open3d`` skip loading dash and plotly until Open3D's plotly viewer is used.
+
+    ``open3d.visualization`` imports ``draw_plotly``, which imports dash and plotly (~0.35 s of CPU,
+    half of Open3D's import) that the pipeline never uses. Before Open3D is imported, this puts a
+    stand-in module there whose ``get_plotly_fig`` / ``draw_plotly`` / ``draw_plotly_server`` load
+    the real module on their first call (any other name loads it at once), so Open3D behaves the
+    same for a caller that does use them. Returns False (and does nothing) once Open3D is loaded.
+    """
+    import importlib.util
+    import sys
+    import types
+
+    name = "open3d.visualization.draw_plotly"
+    if "open3d" in sys.modules or name in sys.modules:
+        return False
+    try:
+        spec = importlib.util.find_spec("open3d")
+    except (ImportError, ValueError):
+        return False
+    if spec is None:
+        return False
+    real: dict = {}
+
+    def load():
+        if "module" not in real:
+            parent = sys.modules.get("open3d.visualization")
+            keep = getattr(parent, "draw_plotly", None)  # the function, not the module of that name
+            sys.modules.pop(name, None)
+            real["module"] = importlib.import_module(name)
+            if parent is not None and keep is not None:
+                parent.draw_plotly = keep  # importing the submodule set the attribute to the module
+        return real["module"]
+
+    stub = types.ModuleType(name, "stand-in: the real module is loaded on first use (lowlight_mapper)")
+    for fn in ("get_plotly_fig", "draw_plotly", "draw_plotly_server"):
+        def wrapper(*args, _fn=fn, **kwargs):
+            return getattr(load(), _fn)(*args, **kwargs)
+
+        wrapper.__name__ = wrapper.__qualname__ = fn
+        setattr(stub, fn, wrapper)
+    def other(attr: str):  # PEP 562: names the stand-in does not know (not the import system's dunders)
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        return getattr(load(), attr)
+
+    stub.__getattr__ = other
+    sys.modules[name] = stub
+    return True
+
+
+def warm_later() -> None:
+    """Allow the warm-import thread to load :data:`WARM_LATER` now."""
+    if _warm_gate is not None:
+        _warm_gate.set()
+
+
+def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = WARM_LATER,
+                 later_timeout_s: float = 60.0) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
     Loading torch, Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
     when each is imported by the stage that first needs it; most of it is reading and relocating
-    shared libraries, which overlaps with the enhance stage's work. A module a stage imports while
-    the thread is still on it is simply waited for (Python's per-module import lock). Off with
-    ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
+    shared libraries, which overlaps with the enhance stage's work. ``later`` modules are imported
+    once :func:`warm_later` is called (or after ``later_timeout_s``). A module a stage imports while
+    the thread is still on it is simply waited for (Python's per-module import lock), and a stage
+    that needs a ``later`` module earlier imports it itself. Open3D is imported without dash and
+    plotly (:func:`defer_open3d_plotly`). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
     """
-    global _warmed
+    global _warmed, _warm_gate
     if _warmed:
         return
     _warmed = True
     import sys
     import threading
+
+    gate = _warm_gate = threading.Event()
+    later = tuple(later)
 
     def work():
         import importlib as il
@@ -571,13 +792,19 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES) -> None:
                 matplotlib.use("Agg")  # what the stages use; set before pyplot is imported
             except Exception:  # noqa: BLE001 - optional
                 pass
-        for m in modules:
+        try:
+            defer_open3d_plotly()
+        except Exception as e:  # noqa: BLE001 - then Open3D is imported whole
+            log.debug("open3d plotly stand-in not installed: %s", e)
+        for i, m in enumerate(tuple(modules) + later):
+            if i == len(tuple(modules)) and later:
+                gate.wait(timeout=later_timeout_s)
             try:
                 il.import_module(m)
             except Exception as e:  # noqa: BLE001 - a stage that needs it reports the failure itself
                 log.debug("warm import of %s failed: %s", m, e)
         WARM_STATS["cpu_s"] = round(time.thread_time() - t0, 3)
-        log.debug("warm imports done: %.2f s of CPU (charged to the stage that was running)", WARM_STATS["cpu_s"])
+        log.debug("warm imports done: %.2f s of CPU (charged to the stages that were running)", WARM_STATS["cpu_s"])
 
     threading.Thread(target=work, name="warm-imports", daemon=True).start()
 
@@ -602,25 +829,47 @@ MAPPING_STAGES = ("10_enhance", "20_track", "30_refine", "40_fuse")
 def realtime_summary(stages: dict, info: dict) -> dict | None:
     """Mapping time (:data:`MAPPING_STAGES`, as they ran) against the recording's length.
 
-    ``realtime_factor`` = mapping seconds / recording seconds (``frames / rate``): below 1 is faster
-    than real time. None when the recording's rate is unknown or a mapping stage did not run now.
+    ``seconds``: the wall time from the start of the first mapping stage that ran to the end of the
+    last (``span_s`` of the stages: overlapped stages count once, the moments between stages count
+    too); without spans (older reports) the sum of the stages' seconds. ``cpu_seconds`` likewise:
+    the process's CPU time over that span, else the sum. ``stage_seconds_sum`` is the plain sum
+    (larger than ``seconds`` when stages overlapped). ``realtime_factor`` = seconds / recording
+    seconds (``frames / rate``): below 1 is faster than real time. None when the recording's rate is
+    unknown or no mapping stage ran now.
     """
     ran = [n for n in MAPPING_STAGES if n in stages and stages[n].get("status") == "ran"]
     frames, rate = info.get("frames"), info.get("rate_hz")
     if not ran or not frames or not rate:
         return None
-    secs = sum(stages[n]["seconds"] for n in ran)
-    cpu = sum(stages[n].get("cpu_seconds", 0.0) for n in ran)
+    total = sum(stages[n]["seconds"] for n in ran)
+    cpu_total = sum(stages[n].get("cpu_seconds", 0.0) for n in ran)
+    spans = [stages[n].get("span_s") for n in ran]
+    cpu_spans = [stages[n].get("cpu_span_s") for n in ran]
+    if all(spans) and all(cpu_spans):
+        secs = max(s[1] for s in spans) - min(s[0] for s in spans)
+        cpu = max(c[1] for c in cpu_spans) - min(c[0] for c in cpu_spans)
+        how = "span"
+    else:
+        secs, cpu, how = total, cpu_total, "sum"
+    overlapped = sorted({tuple(sorted((n, stages[n]["overlapped_with"]))) for n in ran
+                         if stages[n].get("overlapped_with") in ran})
     rec_s = frames / rate
     return {"stages": ran, "complete": len(ran) == sum(1 for n in MAPPING_STAGES if n in stages),
-            "seconds": round(secs, 3), "cpu_seconds": round(cpu, 3), "recording_seconds": round(rec_s, 3),
+            "seconds": round(secs, 3), "cpu_seconds": round(cpu, 3), "measured": how,
+            "stage_seconds_sum": round(total, 3), "overlapped": [list(p) for p in overlapped],
+            "recording_seconds": round(rec_s, 3),
             "realtime_factor": round(secs / rec_s, 3), "ms_per_frame": round(1000.0 * secs / frames, 2),
             "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
 
 
 def build_summary(root: Path, results: dict[str, StageResult], not_applicable: dict[str, str],
-                  published: dict[str, str | None], seconds: float) -> dict:
-    """The numbers of a run (``report.json``): recording, stages with timings, metrics, outputs."""
+                  published: dict[str, str | None], seconds: float, t_start: float | None = None) -> dict:
+    """The numbers of a run (``report.json``): recording, stages with timings, metrics, outputs.
+
+    Stages that ran get ``span_s`` ([start, end] in seconds from ``t_start``, the run's start) and
+    ``cpu_span_s`` ([start, end] of the process's CPU clock) beside ``seconds`` / ``cpu_seconds``;
+    ``overlapped_with`` names the stage that ran concurrently (its CPU seconds are then shared).
+    """
     meta = run_meta = RunDir(root).manifest().get("meta", {})
     stages = {}
     for name, res in results.items():
@@ -632,6 +881,11 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
             "key": res.key,
             "outputs": res.outputs,
         }
+        if not res.skipped and res.span is not None and t_start is not None:
+            stages[name]["span_s"] = [round(res.span[0] - t_start, 3), round(res.span[1] - t_start, 3)]
+            stages[name]["cpu_span_s"] = [round(res.cpu_span[0], 3), round(res.cpu_span[1], 3)]
+        if not res.skipped and stage_json.get("overlapped_with"):
+            stages[name]["overlapped_with"] = stage_json["overlapped_with"]
     for name, why in not_applicable.items():
         stages[name] = {"status": "not applicable", "reason": why}
     info = _read_json(root / "00_read" / "info.json")

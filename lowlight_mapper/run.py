@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,6 +102,10 @@ class StageResult:
     seconds: float
     outputs: dict
     cpu_seconds: float = 0.0  # CPU time of the process while the stage ran (all threads)
+    #: when it ran in this process: (start, end) of ``time.perf_counter()`` and of ``time.process_time()``
+    #: (stages that ran concurrently overlap; the pipeline's real-time figure is the span, not the sum)
+    span: tuple[float, float] | None = None
+    cpu_span: tuple[float, float] | None = None
 
 
 class RunDir:
@@ -110,6 +115,7 @@ class RunDir:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.manifest_path = self.root / "manifest.json"
+        self._mlock = threading.RLock()  # two stages may run at once (threads): one manifest writer at a time
         self._clean_stale_tmp()
 
     # ---- manifest ----------------------------------------------------------------------------
@@ -122,14 +128,16 @@ class RunDir:
         return {"stages": {}}
 
     def _update_manifest(self, name: str, entry: dict) -> None:
-        m = self.manifest()
-        m.setdefault("stages", {})[name] = entry
-        atomic_write_json(self.manifest_path, m)
+        with self._mlock:
+            m = self.manifest()
+            m.setdefault("stages", {})[name] = entry
+            atomic_write_json(self.manifest_path, m)
 
     def set_meta(self, **kv: Any) -> None:
-        m = self.manifest()
-        m.setdefault("meta", {}).update(kv)
-        atomic_write_json(self.manifest_path, m)
+        with self._mlock:
+            m = self.manifest()
+            m.setdefault("meta", {}).update(kv)
+            atomic_write_json(self.manifest_path, m)
 
     def mark_stage(self, name: str, status: str, **kv: Any) -> None:
         """Record a stage that was not run (e.g. ``not applicable: no ground truth``) in the manifest."""
@@ -232,11 +240,15 @@ class RunDir:
         inputs: dict[str, str],
         fn: Callable[[Path], dict | None],
         force: bool = False,
+        extra: dict | None = None,
     ) -> StageResult:
         """Run ``fn(tmp_dir) -> outputs`` unless a complete folder with the same key exists.
 
         ``outputs`` (a JSON-able dict the function returns: numbers, file names) is stored in the
-        stage's ``.stage.json`` and returned again when the stage is skipped.
+        stage's ``.stage.json`` and returned again when the stage is skipped. ``extra``: more entries
+        for ``.stage.json`` and the manifest (not part of the key), e.g. ``overlapped_with``.
+
+        Thread-safe for different stages of one run directory (the pipeline overlaps two stages).
         """
         key = self.stage_key(name, version, config, inputs)
         final = self.stage_dir(name)
@@ -252,19 +264,23 @@ class RunDir:
         t0 = time.perf_counter()
         c0 = time.process_time()  # CPU time of every thread of this process (honest under a shared machine's load)
         started = time.strftime("%Y-%m-%dT%H:%M:%S")
-        self._update_manifest(name, {"key": key, "version": str(version), "status": "running", "started": started})
+        extra = dict(extra or {})
+        self._update_manifest(name, {"key": key, "version": str(version), "status": "running", "started": started,
+                                     **extra})
         try:
             outputs = fn(tmp) or {}
         except BaseException as e:
             shutil.rmtree(tmp, ignore_errors=True)
             self._update_manifest(name, {"key": key, "version": str(version), "status": "failed", "started": started,
-                                         "error": f"{type(e).__name__}: {e}"[:500]})
+                                         "error": f"{type(e).__name__}: {e}"[:500], **extra})
             raise
-        seconds = time.perf_counter() - t0
-        cpu_seconds = time.process_time() - c0
+        t1, c1 = time.perf_counter(), time.process_time()
+        seconds = t1 - t0
+        cpu_seconds = c1 - c0
         info = {"stage": name, "key": key, "version": str(version), "inputs": inputs, "config": config,
                 "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3),
-                "load_avg_1min": _load_avg(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "outputs": outputs}
+                "load_avg_1min": _load_avg(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra,
+                "outputs": outputs}
         (tmp / STAGE_FILE).write_text(json.dumps(info, indent=2, default=_json_default))
         # swap into place: old folder aside, new folder in, old folder removed
         trash = None
@@ -277,9 +293,10 @@ class RunDir:
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
         self._update_manifest(name, {"key": key, "version": str(version), "status": "done", "started": started,
-                                     "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3)})
-        log.info("stage %s: done in %.1f s (CPU %.1f s)", name, seconds, cpu_seconds)
-        return StageResult(name, final, key, False, seconds, outputs, cpu_seconds)
+                                     "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3), **extra})
+        log.info("stage %s: done in %.1f s (CPU %.1f s%s)", name, seconds, cpu_seconds,
+                 f" of the process, shared with {extra['overlapped_with']}" if extra.get("overlapped_with") else "")
+        return StageResult(name, final, key, False, seconds, outputs, cpu_seconds, (t0, t1), (c0, c1))
 
 
 def _load_avg() -> float | None:

@@ -65,7 +65,10 @@ def test_suite_on_tiny_site(tiny_site, tmp_path):
     for col in ("enhance ms/f", "track ms/f", "refine ms/f", "fuse ms/f"):
         assert ours[col] is not None and ours[col] >= 0, col
     parts = sum(ours[c] for c in ("enhance ms/f", "track ms/f", "refine ms/f", "fuse ms/f"))
-    assert ours["e2e ms/f"] == pytest.approx(parts, rel=1e-6)
+    # e2e: the wall time from the start of enhance to the end of fuse: at least track + refine + fuse (they run
+    # one after another; with --overlap enhance runs beside track), at most the sum of the four stages plus the
+    # pipeline's bookkeeping between them (cache keys, renames: well under 0.5 s in all)
+    assert sum(ours[c] for c in ("track ms/f", "refine ms/f", "fuse ms/f")) <= ours["e2e ms/f"] <= parts + 500.0 / 34
     assert ours["e2e / duration"] == pytest.approx(ours["e2e ms/f"] * 34 / 1000.0 / seq.duration_s, rel=1e-6)
     assert ours["peak RSS MiB"] > 50
     assert 0.2 < ours["F@2cm"] <= 1.0
@@ -86,8 +89,10 @@ def test_suite_on_tiny_site(tiny_site, tmp_path):
     assert sp["real-time factor"] == pytest.approx(ours["e2e / duration"], rel=1e-6)
     for col in ("enhance CPU ms/f", "track CPU ms/f", "refine CPU ms/f", "fuse CPU ms/f"):
         assert sp[col] is not None and sp[col] > 0, col
-    assert sp["e2e CPU s"] == pytest.approx(sum(sp[c] for c in ("enhance CPU ms/f", "track CPU ms/f",
-                                                                "refine CPU ms/f", "fuse CPU ms/f")) * 34 / 1000, rel=1e-6)
+    # the process's CPU time over the mapping span: enhance's and track's CPU columns both count their shared span
+    cpu_parts = sum(sp[c] for c in ("enhance CPU ms/f", "track CPU ms/f", "refine CPU ms/f", "fuse CPU ms/f")) * 34 / 1000
+    cpu_later = sum(sp[c] for c in ("track CPU ms/f", "refine CPU ms/f", "fuse CPU ms/f")) * 34 / 1000
+    assert cpu_later * 0.999 - 0.01 <= sp["e2e CPU s"] <= cpu_parts + 0.5  # + the bookkeeping between stages
     assert sp["load avg"] is not None and sp["load avg"] >= 0
     targets = bp.targets_table(records, [])
     assert targets.columns[-1] == "met"

@@ -287,8 +287,16 @@ def _ours(spec: dict) -> dict:
         res[f"{key}_ms"] = None if s is None else 1000.0 * s / max(n, 1)
         c = st.get(name, {}).get("cpu_seconds")
         res[f"{key}_cpu_ms"] = None if s is None or c is None else 1000.0 * float(c) / max(n, 1)
-    res["e2e_s"] = sum(res[f"{k}_s"] or 0.0 for k in ("enhance", "track", "refine", "fuse"))
-    res["e2e_cpu_s"] = sum(1e-3 * n * (res[f"{k}_cpu_ms"] or 0.0) for k in ("enhance", "track", "refine", "fuse"))
+    rt = summary.get("realtime") or {}
+    if rt.get("measured") == "span" and rt.get("complete"):
+        # the mapping's wall time from the start of enhance to the end of fuse (enhance and track overlap:
+        # their seconds add up to more) and the process's CPU time over it
+        res["e2e_s"], res["e2e_cpu_s"] = float(rt["seconds"]), float(rt["cpu_seconds"])
+    else:
+        res["e2e_s"] = sum(res[f"{k}_s"] or 0.0 for k in ("enhance", "track", "refine", "fuse"))
+        res["e2e_cpu_s"] = sum(1e-3 * n * (res[f"{k}_cpu_ms"] or 0.0)
+                               for k in ("enhance", "track", "refine", "fuse"))
+    res["overlapped"] = rt.get("overlapped") or []
     res["load_avg"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     res["cached"] = [k for k, v in st.items() if v.get("status") == "cached"]
     tr = st.get("20_track", {}).get("outputs", {})
@@ -557,9 +565,12 @@ def speed_table(records: list[dict]) -> Table:
               g["refine_ms"], g["fuse_ms"], g["e2e_s"], g["rt_ratio"], g.get("enhance_cpu_ms"), g.get("track_cpu_ms"),
               g.get("refine_cpu_ms"), g.get("fuse_cpu_ms"), g.get("e2e_cpu_s"), g.get("load_avg"))
     t.notes.append("ms/f: stage seconds (.stage.json) over all frames of the recording; CPU: the process's CPU time "
-                   "while the stage ran (every thread); real-time factor = e2e s / recording s (< 1: faster than real "
-                   "time); load avg: 1-minute load average when the run ended (2 cores: above 2 the wall times are "
-                   "inflated by other work).")
+                   "while the stage ran (every thread); with --overlap (off by default) enhance and track run concurrently, "
+                   "so their ms/f overlap and their CPU columns both count the shared span; "
+                   "e2e s: wall time from the start of enhance to the end of fuse (report.json realtime.seconds), "
+                   "e2e CPU s the process's CPU time over it; real-time factor = e2e s / recording s (< 1: faster "
+                   "than real time); load avg: 1-minute load average when the run ended (2 cores: above 2 the wall "
+                   "times are inflated by other work).")
     return t
 
 

@@ -17,6 +17,9 @@ def register(sub) -> None:
     p.add_argument("--recipe", default="synthetic_site", help="recipe (default synthetic_site)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a recipe field (repeatable)")
+    from .run_cmd import add_overlap_arg
+
+    add_overlap_arg(p)
     p.set_defaults(func=run)
 
 
@@ -65,7 +68,7 @@ def run(args) -> int:
     handler = add_log_file(run_dir / "log.txt")
     try:
         log.info("demo: %s -> %s", bag, run_dir)
-        summary = run_pipeline(bag, args.recipe, run_dir, overrides=args.overrides)
+        summary = run_pipeline(bag, args.recipe, run_dir, overrides=args.overrides, overlap=args.overlap)
     finally:
         logging.getLogger("lowlight_mapper").removeHandler(handler)
         handler.close()

@@ -25,9 +25,21 @@ def register(sub) -> None:
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="rerun this stage even when up to date (repeatable)")
     p.add_argument("--no-report", action="store_true", help="do not write report.html / report.json")
+    add_overlap_arg(p)
     p.add_argument("--dry-run", action="store_true",
                    help="run nothing: say which stages would run and why (changed recipe keys, code, inputs)")
     p.set_defaults(func=run)
+
+
+def add_overlap_arg(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--overlap", dest="overlap", action="store_true",
+                   help="run enhance and track concurrently when both run, track reading each enhanced frame as it "
+                        "is written (about 1 s faster on the 300-frame demo; off by default, see docs/notes/pipeline.md; "
+                        "also LOWLIGHT_MAPPER_OVERLAP=1)")
+    g.add_argument("--no-overlap", dest="overlap", action="store_false",
+                   help="run enhance and track one after the other (the default)")
+    p.set_defaults(overlap=None)
 
 
 def add_log_file(path):
@@ -59,12 +71,19 @@ def print_summary(summary: dict, out) -> None:
             print(f"  {name:<12} not applicable ({st.get('reason')})")
         else:
             cpu = f"  (CPU {st['cpu_seconds']:.1f} s)" if st.get("cpu_seconds") and st["status"] == "ran" else ""
+            if cpu and st.get("overlapped_with"):
+                cpu = f"  (CPU {st['cpu_seconds']:.1f} s, whole process; ran alongside {st['overlapped_with']})"
             print(f"  {name:<12} {st['status']:<7} {st['seconds']:8.1f} s{cpu}")
     rt = summary.get("realtime")
     if rt:
-        print(f"  mapping ({' + '.join(n.split('_', 1)[1] for n in rt['stages'])}): {rt['seconds']:.1f} s for a "
-              f"{rt['recording_seconds']:.1f} s recording = {rt['realtime_factor']:.2f} x real time "
-              f"({rt['ms_per_frame']:.1f} ms/frame; load average {rt['load_avg_1min']})")
+        how = ("wall, start to end" if rt.get("measured") == "span" else "sum of the stages")
+        if rt.get("overlapped"):
+            how += "; " + ", ".join(" and ".join(n.split("_", 1)[1] for n in p) for p in rt["overlapped"]) + \
+                f" overlapped: the stage times add up to {rt['stage_seconds_sum']:.1f} s"
+        print(f"  mapping ({' + '.join(n.split('_', 1)[1] for n in rt['stages'])}): {rt['seconds']:.1f} s ({how}), "
+              f"CPU {rt['cpu_seconds']:.1f} s, for a {rt['recording_seconds']:.1f} s recording = "
+              f"{rt['realtime_factor']:.2f} x real time ({rt['ms_per_frame']:.1f} ms/frame; load average "
+              f"{rt['load_avg_1min']})")
     for name in ("trajectory.tum", "mesh.ply", "mesh.glb", "sparse", "report.html"):
         if (root / name).exists():
             print(f"  {name:<15} {root / name}")
@@ -110,7 +129,7 @@ def run(args) -> int:
     logging.getLogger("lowlight_mapper.commands").info("command: %s", shlex.join(["lowlight-mapper"] + cmd))
     try:
         summary = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
-                               overrides=args.overrides, report=not args.no_report)
+                               overrides=args.overrides, report=not args.no_report, overlap=args.overlap)
     except Exception as e:
         import traceback
 

@@ -73,8 +73,11 @@ def enhance_grey_frames(enhancer, frames: Iterable, batch_size: int = 8) -> Iter
             yield f, g, ms
 
 
-def enhance_stage(cfg: EnhanceConfig, seq, out_dir: str | Path) -> dict:
+def enhance_stage(cfg: EnhanceConfig, seq, out_dir: str | Path, live=None) -> dict:
     """Enhance every frame of ``seq`` (a :class:`~lowlight_mapper.io.base.Sequence`).
+
+    ``live``: a :class:`~lowlight_mapper.io.framestore.LiveFrameStore` told of every frame as it is
+    written (the pipeline's track stage reads them concurrently); the caller finishes/fails it.
 
     Returns a dict: ``method``, ``frames``, ``raw_mean``, ``enhanced_mean`` (mean grey, 0..255),
     ``ms_per_frame`` (the enhancer alone), ``frames_per_s`` (the whole stage), ``store_mib`` and
@@ -101,7 +104,8 @@ def enhance_stage(cfg: EnhanceConfig, seq, out_dir: str | Path) -> dict:
             for f, g, ms in progress(enhance_grey_frames(enh, src, cfg.batch_size), total=n,
                                      desc=f"enhance ({cfg.method})"):
                 if store is None:
-                    store = FrameStore(out_dir / "frames", color="derived" if f.color_u8 is not None else "none")
+                    store = FrameStore(out_dir / "frames", color="derived" if f.color_u8 is not None else "none",
+                                       live=live)
                 store.write(f.index, f.timestamp, g)
                 raw, enh_mean = float(f.grey_u8.mean()), float(g.mean())
                 fh.write(f"{f.index},{f.timestamp:.9f},{raw:.3f},{enh_mean:.3f},{ms:.3f}\n")

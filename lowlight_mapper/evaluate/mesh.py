@@ -140,7 +140,9 @@ def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intri
     w, h = int(round(k.width * s)), int(round(k.height * s))
     Ks = np.array([[k.fx * s, 0, (k.cx + 0.5) * s - 0.5], [0, k.fy * s, (k.cy + 0.5) * s - 0.5], [0, 0, 1]])
     seen = np.zeros(len(points), np.int32)
-    for wfc in T:
+
+    def visible(wfc: np.ndarray) -> np.ndarray:
+        """Indices of the points camera ``wfc`` sees."""
         cfw = np.linalg.inv(wfc)
         rays = scene.create_rays_pinhole(o3c.Tensor(Ks), o3c.Tensor(cfw), w, h)
         ans = scene.cast_rays(rays)
@@ -158,7 +160,16 @@ def observed_mask(gt_mesh, points: np.ndarray, world_from_cam: np.ndarray, intri
         ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
         idx = np.nonzero(ok)[0]
         vis = z[idx] <= zmap[v[idx], u[idx]] + tol
-        seen[idx[vis]] += 1
+        return idx[vis]
+
+    # views in two threads: one's numpy work overlaps the other's ray casting (both release the GIL);
+    # the counts are sums of integers, so the order of the views does not matter
+    from concurrent.futures import ThreadPoolExecutor
+
+    scene.cast_rays(o3c.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))  # the scene commits on first use
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for idx in pool.map(visible, T):
+            seen[idx] += 1
     return seen >= min_views
 
 

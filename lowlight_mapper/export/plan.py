@@ -60,7 +60,9 @@ def rasterise_top(vertices_plan: np.ndarray, faces: np.ndarray, attrs: np.ndarra
     e = np.maximum.reduce([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)])
     small = e <= 8.0
     zbuf = np.full(H * W, -np.inf)
-    pts_lin, pts_z, pts_a = [], [], []
+    # samples: (pixel, height, attributes) per piece; the attributes of the small triangles' splats are
+    # computed only once the top height of every pixel is known, for the samples on top (pts_a None)
+    pts_lin, pts_z, pts_a, splat = [], [], [], []
     # small triangles (all of a TSDF mesh at ~1 px/cm): splat a barycentric grid, vectorised
     r_all = np.clip(np.ceil(e * 1.5).astype(int), 1, 12)
     for r in np.unique(r_all[small]):
@@ -73,13 +75,13 @@ def rasterise_top(vertices_plan: np.ndarray, faces: np.ndarray, attrs: np.ndarra
         step = max(1, 2_000_000 // len(W3))  # bound memory
         for s0 in range(0, len(ts), step):
             tc = ts[s0:s0 + step]
-            P = np.einsum("pk,tkd->tpd", W3, pv[tc])  # (T, P, 3)
-            A = np.einsum("pk,tkd->tpd", W3, att[tc])
+            P = np.matmul(W3, pv[tc])  # (T, P, 3); matmul: ~8x faster than the same einsum
             col = np.clip(np.round(P[..., 0]).astype(np.int64), 0, W - 1).ravel()
             row = np.clip(np.round(P[..., 1]).astype(np.int64), 0, H - 1).ravel()
             pts_lin.append(row * W + col)
             pts_z.append(P[..., 2].ravel())
-            pts_a.append(A.reshape(-1, A.shape[-1]))
+            pts_a.append(None)
+            splat.append((W3, tc))
     # big triangles (design meshes, decimated copies): every pixel centre of the bounding box
     for k in np.nonzero(~small)[0]:
         tri = pv[t[k]]
@@ -116,12 +118,16 @@ def rasterise_top(vertices_plan: np.ndarray, faces: np.ndarray, attrs: np.ndarra
         return np.full((H, W), np.nan), np.zeros((H, W, att.shape[1])), (x0, y1)
     for lin_c, z_c in zip(pts_lin, pts_z):
         np.maximum.at(zbuf, lin_c, z_c)
-    lin = np.concatenate(pts_lin)
-    z = np.concatenate(pts_z)
-    A = np.concatenate(pts_a)
-    top = z >= zbuf[lin]
-    out_a = np.zeros((H * W, A.shape[1]))
-    out_a[lin[top]] = A[top]
+    # the samples on top give the pixel its attributes; where several tie, the last one (in this order)
+    out_a = np.zeros((H * W, att.shape[1]))
+    k_splat = 0
+    for lin_c, z_c, a_c in zip(pts_lin, pts_z, pts_a):
+        top = z_c >= zbuf[lin_c]
+        if a_c is None:
+            W3, tc = splat[k_splat]
+            k_splat += 1
+            a_c = np.matmul(W3, att[tc]).reshape(-1, att.shape[1])
+        out_a[lin_c[top]] = a_c[top]
     height = np.where(np.isfinite(zbuf), zbuf, np.nan).reshape(H, W)
     return height, out_a.reshape(H, W, -1), (x0, y1)
 

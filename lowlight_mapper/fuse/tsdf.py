@@ -20,6 +20,7 @@ Example::
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 
@@ -56,7 +57,9 @@ def filter_depth_u16(depth_u16: np.ndarray, depth_scale: float, depth_min: float
     """:func:`filter_depth` on raw depth units (``metres = value x depth_scale``); returns uint16.
 
     The same rule in the sensor's units, without a float copy of the frame (~4x cheaper):
-    out of range and flying pixels become 0.
+    out of range and flying pixels become 0. The flying-pixel test ``range > edge * max(z, 1 m)``
+    (float32, as :func:`filter_depth`) is an integer comparison against a table of its threshold for
+    every depth value (:func:`_flying_limits`: exact, ~40 % less CPU than computing it per pixel).
     """
     import cv2
 
@@ -68,17 +71,29 @@ def filter_depth_u16(depth_u16: np.ndarray, depth_scale: float, depth_min: float
     if edge_filter_m > 0:
         kernel = np.ones((3, 3), np.uint8)
         dmax = cv2.dilate(out, kernel)
-        invalid_high = out.copy()
-        invalid_high[mask == 0] = 65535  # invalid pixels never set the minimum
-        dmin = cv2.erode(invalid_high, kernel)
+        high = np.full_like(out, 65535)  # invalid pixels never set the minimum
+        cv2.copyTo(out, mask, high)
+        dmin = cv2.erode(high, kernel)
         rng = cv2.subtract(dmax, dmin)  # saturating: 0 where only invalid neighbours
-        # flying: range > edge * max(z, 1 m), all in depth units (float32 as filter_depth)
-        one_m = np.float32(1.0 / depth_scale)
-        thr = cv2.max(out.astype(np.float32), float(one_m))
-        flying = cv2.compare(rng.astype(np.float32), thr * np.float32(edge_filter_m), cv2.CMP_GT)
+        limit = np.take(_flying_limits(float(depth_scale), float(edge_filter_m)), out)
+        flying = cv2.compare(rng, limit, cv2.CMP_GT)
         cv2.bitwise_and(flying, mask, dst=flying)
         out[flying > 0] = 0
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _flying_limits(depth_scale: float, edge_filter_m: float) -> np.ndarray:
+    """``L[v]`` (65536,) uint16: a pixel of depth value ``v`` is flying when its 3x3 range exceeds ``L[v]``.
+
+    ``range > float32(max(v, 1 m in units) * edge)`` for an integer range is ``range > floor(that)``;
+    the float32 arithmetic is the one the per-pixel test used, so the table gives the same pixels.
+    """
+    one_m = np.float32(1.0 / depth_scale)
+    thr = np.maximum(np.arange(65536, dtype=np.float32), one_m) * np.float32(edge_filter_m)
+    lim = np.clip(np.floor(thr), 0, 65535).astype(np.uint16)
+    lim.setflags(write=False)
+    return lim
 
 
 def resolve_device(device: str = "auto"):

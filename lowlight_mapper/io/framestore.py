@@ -26,12 +26,19 @@ Version-1 folders (``NNNNNN.grey.png`` + ``NNNNNN.color.jpg``) are still read.
 
 Frames are written one at a time (streaming): data is appended before the index row that names
 it, so an interrupted writer never leaves an index row without its data.
+
+:class:`LiveFrameStore` reads a store while another thread of the same process writes it (the
+pipeline runs the enhance and track stages concurrently): the writer (``FrameStore(..., live=L)``)
+announces every frame after its bytes are flushed, the reader waits for the frame it asks for and
+reads it from the file the writer appends to (an open descriptor: the writer's folder may be
+renamed into place meanwhile). A writer that fails makes every waiting read raise.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -72,11 +79,13 @@ class FrameStore:
             computed from when :meth:`color` is not handed the frame's raw colour.
     """
 
-    def __init__(self, root: str | Path, color: str | None = None, source=None):
+    def __init__(self, root: str | Path, color: str | None = None, source=None, live: "LiveFrameStore | None" = None):
         if color is not None and color not in COLOR_MODES:
             raise ValueError(f"color must be one of {COLOR_MODES}, got {color!r}")
         self.root = Path(root)
         self.source = source
+        self.live = live  # writing only: announce every written frame to this reader (another thread)
+        self._row0 = 0
         self._color_mode_w = color
         self._index: dict[int, float] | None = None
         self._rows: dict[int, int] | None = None
@@ -100,12 +109,15 @@ class FrameStore:
                     self._color_mode_w is not None and self._color_mode_w != m["color"]):
                 raise InputError(self.root, f"cannot append {w}x{h} frames to this frame store ({m})")
             rows = sum(1 for _ in open(self.root / "index.csv")) - 1
+            self._row0 = rows
             for name, ch in (("grey.u8", 1), ("color.u8", 3)):
                 if name == "grey.u8" or m["color"] == "stored":
                     fh = open(self.root / name, "ab")
                     fh.truncate(rows * h * w * ch)  # data of an interrupted write that has no index row
                     setattr(self, "_grey_fh" if ch == 1 else "_color_fh", fh)
             self._fh = open(self.root / "index.csv", "a")
+            if self.live is not None:
+                self.live.attach(self.root / "grey.u8", (h, w))
             return
         mode = self._color_mode_w or ("stored" if color_u8 is not None else "none")
         meta = {"format": FORMAT, "version": VERSION, "width": int(w), "height": int(h), "color": mode,
@@ -119,6 +131,8 @@ class FrameStore:
         self._fh = open(self.root / "index.csv", "w")
         self._fh.write("index,timestamp\n")
         self._meta = meta
+        if self.live is not None:
+            self.live.attach(self.root / "grey.u8", (h, w))
 
     def write(self, index: int, timestamp: float, grey_u8: np.ndarray, color_u8: np.ndarray | None = None) -> None:
         """Append one frame: ``grey_u8`` (H, W) uint8; ``color_u8`` (H, W, 3) RGB uint8 (stored mode)."""
@@ -140,6 +154,9 @@ class FrameStore:
         self._fh.write(f"{int(index)},{timestamp:.9f}\n")
         self._n_written += 1
         self._index = self._rows = None
+        if self.live is not None:
+            self._grey_fh.flush()  # the reader reads the bytes from the file
+            self.live.publish(int(index), float(timestamp), self._row0 + self._n_written - 1)
 
     def close(self) -> None:
         for name in ("_grey_fh", "_color_fh", "_fh"):
@@ -280,6 +297,143 @@ class FrameStore:
         if img is None:
             raise InputError(p, "unreadable frame")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class LiveFrameStore:
+    """The grey frames of a :class:`FrameStore` that another thread of this process is writing.
+
+    The reader side has what the track stage uses of a FrameStore: ``root``, ``index in store``,
+    :meth:`grey`; each call waits until the writer has written that frame, has moved past it
+    (frames are written in ascending index order) or has finished. The writer side is driven by
+    ``FrameStore(..., live=store)`` (:meth:`attach`, :meth:`publish`) and by whoever runs the writer
+    (:meth:`finish` once it returned, :meth:`fail` when it raised). :meth:`cancel` (the reader gave
+    up) makes the writer's next frame raise, so that it stops too.
+
+    Memory: nothing but the index is kept; frames are read from the file (an open descriptor, so
+    the writer's folder may be renamed into place while the reader is still on it).
+
+    Args:
+        root: the folder being written (error messages name it).
+    """
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self._cond = threading.Condition()
+        self._rows: dict[int, int] = {}
+        self._ts: dict[int, float] = {}
+        self._last = -1  # highest index written so far
+        self._done = False
+        self._error: BaseException | None = None
+        self._cancelled: str | None = None
+        self._fd: int | None = None
+        self._shape: tuple[int, int] | None = None
+        self.waits = 0  # reads that had to wait for the writer (how often the reader caught up)
+        self.wait_s = 0.0
+
+    # ---- writer side ---------------------------------------------------------------------------
+    def attach(self, grey_path: str | Path, shape: tuple[int, int]) -> None:
+        """The file the grey frames go to (opened now, before the folder can be renamed)."""
+        with self._cond:
+            if self._fd is None:
+                self._fd = os.open(grey_path, os.O_RDONLY)
+                self._shape = (int(shape[0]), int(shape[1]))
+
+    def publish(self, index: int, timestamp: float, row: int) -> None:
+        """Frame ``index`` is in the file at ``row`` (its bytes flushed)."""
+        from ..errors import StageError
+
+        with self._cond:
+            if self._cancelled is not None:
+                raise StageError(f"stopped: {self._cancelled}")
+            self._rows[index] = row
+            self._ts[index] = timestamp
+            self._last = max(self._last, index)
+            self._cond.notify_all()
+
+    def finish(self) -> None:
+        """The writer returned: every frame it will write is there."""
+        with self._cond:
+            self._done = True
+            self._cond.notify_all()
+
+    def fail(self, exc: BaseException) -> None:
+        """The writer raised ``exc``: waiting and later reads raise a StageError naming it."""
+        with self._cond:
+            self._error = exc
+            self._done = True
+            self._cond.notify_all()
+
+    # ---- reader side ---------------------------------------------------------------------------
+    def cancel(self, reason: str) -> None:
+        """The reader stops: the writer's next :meth:`publish` raises StageError(``reason``)."""
+        with self._cond:
+            self._cancelled = reason
+            self._cond.notify_all()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancelled is not None
+
+    def _wait(self, ready) -> None:
+        import time
+
+        from ..errors import StageError
+
+        with self._cond:
+            if not ready() and not self._done:
+                self.waits += 1
+                t0 = time.perf_counter()
+                while not ready() and not self._done:
+                    self._cond.wait(timeout=1.0)
+                self.wait_s += time.perf_counter() - t0
+            if self._error is not None:
+                e = self._error
+                raise StageError(f"{self.root}: the stage writing these frames failed "
+                                 f"({type(e).__name__}: {e})") from e
+
+    def __contains__(self, index: int) -> bool:
+        index = int(index)
+        self._wait(lambda: index in self._rows or self._last > index)
+        return index in self._rows
+
+    @property
+    def index(self) -> dict[int, float]:
+        """frame index -> timestamp of every frame (waits until the writer finished)."""
+        self._wait(lambda: False)
+        return dict(self._ts)
+
+    def __len__(self) -> int:
+        """Frames in the store (waits until the writer finished)."""
+        return len(self.index)
+
+    def __bool__(self) -> bool:
+        return True  # never waits (``len`` would)
+
+    def grey(self, index: int) -> np.ndarray:
+        """The grey frame ``(H, W) uint8`` (waits for it); InputError when the writer skipped it."""
+        if index not in self:
+            raise InputError(self.root, f"frame {index} is not in the frame store")
+        h, w = self._shape
+        buf = bytearray(h * w)
+        got = os.preadv(self._fd, [buf], self._rows[int(index)] * h * w)
+        if got != h * w:
+            raise InputError(self.root, f"frame {index}: {got} of {h * w} bytes in the file")
+        return np.frombuffer(buf, np.uint8).reshape(h, w)
+
+    def color(self, index: int, raw_color_u8=None, raw_grey_u8=None):
+        raise NotImplementedError("a live frame store serves grey frames only (read colour once it is complete)")
+
+    def close(self) -> None:
+        with self._cond:
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
 
 def disk_bytes(root: str | Path) -> int:
