@@ -152,7 +152,7 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
     return res
 
 
-__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge"]
+__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check"]
 
 
 def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000) -> dict:
