@@ -21,3 +21,11 @@ def need_data(shared: Path, rel: str) -> Path:
     if not p.exists():
         pytest.skip(f"{p} not present")
     return p
+
+
+@pytest.fixture
+def calls(tmp_path, monkeypatch) -> Path:
+    """The file the fake pipeline stages of the pipeline tests append their names to (``$FAKE_CALLS``)."""
+    p = tmp_path / "calls.txt"
+    monkeypatch.setenv("FAKE_CALLS", str(p))
+    return p

@@ -204,13 +204,6 @@ def recording(tmp_path) -> Path:
     return p
 
 
-@pytest.fixture
-def calls(tmp_path, monkeypatch) -> Path:
-    p = tmp_path / "calls.txt"
-    monkeypatch.setenv("FAKE_CALLS", str(p))
-    return p
-
-
 def _take(calls: Path) -> list[str]:
     """The stages that ran since the last call, in stage order (overlapped ones start in either order)."""
     out = calls.read_text().split() if calls.exists() else []

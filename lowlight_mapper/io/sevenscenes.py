@@ -160,10 +160,7 @@ class SevenScenesSequence(Sequence):
             # written by this project (``write_sevenscenes_folder``): depth is already in the colour
             # camera of camera-intrinsics.txt and the poses are the colour camera's; registering again
             # would move depth and truth a second time
-            if K_file is not None:
-                K_depth = K_file
-            else:
-                K_depth = K_color
+            K_depth = K_file if K_file is not None else K_color
             baseline = 0.0
             log.info("%s: depth already registered to colour (%s): not registered again", root, WRITTEN_MARKER)
         differs = (K_depth.undistorted() != K_color.undistorted()) or baseline != 0.0

@@ -517,11 +517,7 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
                         "%.1f px at the border > %.1f px); keeping the VO poses. Set camera.fx/fy or "
                         "refine.refine_intrinsics to use the bundle adjustment", cam["fx_fit"], cam["fy_fit"],
                         data.intrinsics.fx, data.intrinsics.fy, cam["border_shift_px"], cam["limit_px"])
-            guard = {"decision": "camera_rejected", "camera": cam, "checks": []}
-            rec3, st3, _ = _build_only(model, kf_vo)
-            ba3 = {"reproj_before_px": ba["reproj_before_px"], "reproj_after_px": mean_reprojection_error(rec3),
-                   "rejected": {k: v for k, v in ba.items() if k != "loop_ba"}}
-            return rec3, st3, ba3, kf_vo.copy(), list(seg_links), guard
+            return _keep_vo(model, kf_vo, ba, seg_links, {"decision": "camera_rejected", "camera": cam, "checks": []})
     verdict = judge(cfg, data.intrinsics, kf_vo, kf_poses, data.kf_segment, held, intr_refined=_camera_of(rec, data))
     guard = {"decision": "accepted", "checks": [verdict]}
     if cam is not None:
@@ -546,10 +542,15 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
             return rec2, st2, ba2, kf2, list(seg_links), guard
     log.warning("safeguard: keeping the VO poses (the model holds the VO poses and their triangulated tracks)")
     guard["decision"] = "vo_kept"
-    rec3, st3, _ = _build_only(model, kf_vo)
-    ba3 = {"reproj_before_px": ba["reproj_before_px"], "reproj_after_px": mean_reprojection_error(rec3),
-           "rejected": {k: v for k, v in ba.items() if k != "loop_ba"}}
-    return rec3, st3, ba3, kf_vo.copy(), list(seg_links), guard
+    return _keep_vo(model, kf_vo, ba, seg_links, guard)
+
+
+def _keep_vo(model: _Model, kf_vo, ba: dict, seg_links, guard: dict):
+    """The safeguard's result when the VO poses are kept: the model rebuilt at them, the rejected BA's figures."""
+    rec, st, _ = _build_only(model, kf_vo)
+    ba_kept = {"reproj_before_px": ba["reproj_before_px"], "reproj_after_px": mean_reprojection_error(rec),
+               "rejected": {k: v for k, v in ba.items() if k != "loop_ba"}}
+    return rec, st, ba_kept, kf_vo.copy(), list(seg_links), guard
 
 
 def _camera_of(rec, data: TrackData):
