@@ -8,6 +8,7 @@ Quaternions are written ``qx qy qz qw`` (TUM order) unless a name says ``wxyz``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
@@ -73,10 +74,27 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
 
 
 def so3_exp(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) -> rotation matrix (Rodrigues)."""
-    from scipy.spatial.transform import Rotation
+    """Rotation vector (3,) or (N, 3) -> rotation matrix (3, 3) or (N, 3, 3) (Rodrigues).
 
-    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+    One vector (the trackers' Gauss-Newton steps) takes the closed form here (~3 us instead of
+    ~50 us through scipy); stacks go through scipy.
+    """
+    w = np.asarray(rotvec, dtype=np.float64)
+    if w.shape != (3,):
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_rotvec(w).as_matrix()
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-16:  # second-order series: exact to double precision below 1e-8 rad
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = th2 ** 0.5
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # R = I + a [w]x + b [w]x^2
+    return np.array([[1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+                     [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+                     [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)]])
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:

@@ -104,3 +104,18 @@ def test_intrinsics_scaled_and_projection():
     z = np.array([2.0, 3.0])
     np.testing.assert_allclose(k.project(k.backproject(uv, z)), uv)
     assert Intrinsics.from_dict(k.to_dict()) == k
+
+
+def test_so3_exp_closed_form_matches_scipy_at_every_angle():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-12, 1e-9, 1e-7, 1e-4, 0.3, 1.0, 3.1, np.pi):
+        w = rng.normal(size=3)
+        w *= angle / np.linalg.norm(w)
+        R = so3_exp(w)
+        assert R.shape == (3, 3)
+        np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-15)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+    stack = rng.normal(size=(4, 3))
+    np.testing.assert_allclose(so3_exp(stack), Rotation.from_rotvec(stack).as_matrix(), atol=1e-15)

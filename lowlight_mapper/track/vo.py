@@ -191,20 +191,35 @@ def refine_pose_rgbd(K: np.ndarray, obj: np.ndarray, img: np.ndarray, depth_m: n
         ru = fx * pc[:, 0] * iz + cx - img[:, 0]
         rv = fy * pc[:, 1] * iz + cy - img[:, 1]
         rz = (z - depth_m) * wd
-        # d pc / d xi (left perturbation, xi = (omega, v)): [-[pc]x | I]
+        # d pc / d xi (left perturbation, xi = (omega, v)) = [-[pc]x | I], chained through the
+        # projection: rows of d(u, v)/d xi and d z/d xi written out
         x, y = pc[:, 0], pc[:, 1]
-        zero, one = np.zeros_like(z), np.ones_like(z)
-        dpc = np.stack([np.stack([zero, z, -y, one, zero, zero], 1),
-                        np.stack([-z, zero, x, zero, one, zero], 1),
-                        np.stack([y, -x, zero, zero, zero, one], 1)], 1)  # (N, 3, 6)
-        Ju = fx * iz[:, None] * dpc[:, 0] - fx * x[:, None] * (iz * iz)[:, None] * dpc[:, 2]
-        Jv = fy * iz[:, None] * dpc[:, 1] - fy * y[:, None] * (iz * iz)[:, None] * dpc[:, 2]
-        Jz = wd[:, None] * dpc[:, 2]
+        iz2 = iz * iz
+        xy = x * y * iz2
+        Ju = np.empty((len(z), 6))
+        Ju[:, 0] = -fx * xy
+        Ju[:, 1] = fx * (1.0 + x * x * iz2)
+        Ju[:, 2] = -fx * y * iz
+        Ju[:, 3] = fx * iz
+        Ju[:, 4] = 0.0
+        Ju[:, 5] = -fx * x * iz2
+        Jv = np.empty((len(z), 6))
+        Jv[:, 0] = -fy * (1.0 + y * y * iz2)
+        Jv[:, 1] = fy * xy
+        Jv[:, 2] = fy * x * iz
+        Jv[:, 3] = 0.0
+        Jv[:, 4] = fy * iz
+        Jv[:, 5] = -fy * y * iz2
+        Jz = np.zeros((len(z), 6))
+        Jz[:, 0] = wd * y
+        Jz[:, 1] = -wd * x
+        Jz[:, 5] = wd
         e = np.sqrt(ru * ru + rv * rv)
         w = np.where(e < huber_px, 1.0, huber_px / np.maximum(e, 1e-9))
         wz = np.where(np.abs(rz) < huber_px, 1.0, huber_px / np.maximum(np.abs(rz), 1e-9)) * has_d
-        H = (Ju * w[:, None]).T @ Ju + (Jv * w[:, None]).T @ Jv + (Jz * wz[:, None]).T @ Jz
-        g = (Ju * w[:, None]).T @ ru + (Jv * w[:, None]).T @ rv + (Jz * wz[:, None]).T @ rz
+        Juw, Jvw, Jzw = Ju * w[:, None], Jv * w[:, None], Jz * wz[:, None]
+        H = Juw.T @ Ju + Jvw.T @ Jv + Jzw.T @ Jz
+        g = Juw.T @ ru + Jvw.T @ rv + Jzw.T @ rz
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
