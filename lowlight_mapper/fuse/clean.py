@@ -15,15 +15,21 @@ log = logging.getLogger(__name__)
 
 def clean_mesh(mesh, min_component_triangles: int = 200) -> tuple[object, dict]:
     """Remove degenerate/duplicated triangles, connected pieces under ``min_component_triangles``
-    triangles, and vertices no triangle uses. Works in place and returns ``(mesh, info)``."""
+    triangles, and vertices no triangle uses. Works in place and returns ``(mesh, info)``.
+
+    Open3D's duplicate removals (hash maps over every vertex / triangle, ~0.4 s on a 400k-triangle
+    mesh) only run when a cheap sorted check finds a duplicate (a TSDF mesh has none): same result.
+    """
     n0_t, n0_v = len(mesh.triangles), len(mesh.vertices)
-    mesh.remove_duplicated_vertices()
+    if has_duplicated_vertices(np.asarray(mesh.vertices)):
+        mesh.remove_duplicated_vertices()
     mesh.remove_degenerate_triangles()
-    mesh.remove_duplicated_triangles()
+    if has_duplicated_triangles(np.asarray(mesh.triangles), len(mesh.vertices)):
+        mesh.remove_duplicated_triangles()
     removed_small = 0
     pieces = 0
     if len(mesh.triangles) and min_component_triangles > 0:
-        clusters, n_tri = triangle_components(np.asarray(mesh.triangles), len(mesh.vertices))
+        clusters, n_tri = mesh_pieces(np.asarray(mesh.triangles), len(mesh.vertices))
         small = n_tri[clusters] < min_component_triangles
         removed_small = int(small.sum())
         pieces = int((n_tri < min_component_triangles).sum())
@@ -40,6 +46,45 @@ def clean_mesh(mesh, min_component_triangles: int = 200) -> tuple[object, dict]:
     }
     log.debug("mesh cleaning: %s", info)
     return mesh, info
+
+
+def has_duplicated_vertices(vertices: np.ndarray) -> bool:
+    """Whether two vertices have exactly equal coordinates (as Open3D's ``remove_duplicated_vertices`` compares)."""
+    V = np.asarray(vertices, dtype=np.float64)
+    if len(V) < 2:
+        return False
+    V = V + 0.0  # -0.0 -> 0.0: equal coordinates get equal bits
+    bits = np.ascontiguousarray(V).view(np.uint64).reshape(len(V), 3)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F) ^ bits[:, 2]
+    h.sort()
+    return bool(np.any(h[1:] == h[:-1]))  # a hash collision only costs the exact Open3D pass
+
+
+def has_duplicated_triangles(triangles: np.ndarray, n_vertices: int) -> bool:
+    """Whether two triangles are the same up to rotation (Open3D's ``remove_duplicated_triangles`` rule;
+    the winding counts: (0, 1, 2) = (1, 2, 0) != (0, 2, 1))."""
+    F = np.asarray(triangles, dtype=np.int64)
+    if len(F) < 2:
+        return False
+    k = np.argmin(F, axis=1)
+    r = np.arange(len(F))
+    a, b, c = F[r, k], F[r, (k + 1) % 3], F[r, (k + 2) % 3]
+    if n_vertices < (1 << 21):
+        key = (a << 42) | (b << 21) | c
+        key.sort()
+        return bool(np.any(key[1:] == key[:-1]))
+    rows = np.stack([a, b, c], axis=1)
+    return len(np.unique(rows, axis=0)) < len(rows)
+
+
+def mesh_pieces(triangles: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`triangle_components` (the same pieces) by the compiled union-find of
+    :func:`.kernels.triangle_pieces` (~5-10x faster); scipy when numba is missing."""
+    try:
+        from .kernels import triangle_pieces
+    except ImportError:
+        return triangle_components(triangles, n_vertices)
+    return triangle_pieces(np.ascontiguousarray(triangles, dtype=np.int64), int(n_vertices))
 
 
 def triangle_components(triangles: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -80,7 +125,14 @@ def mesh_area(mesh) -> float:
     t = np.asarray(mesh.triangles)
     if len(t) == 0:
         return 0.0
-    return float(0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum())
+    p0 = v[t[:, 0]]
+    a = v[t[:, 1]] - p0
+    b = v[t[:, 2]] - p0
+    # |a x b| by components (what np.cross + np.linalg.norm compute, without their temporaries)
+    cx = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    cy = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    cz = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return float(0.5 * np.sqrt(cx * cx + cy * cy + cz * cz).sum())
 
 
 def read_mesh(path: str | Path):

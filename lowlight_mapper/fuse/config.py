@@ -22,6 +22,10 @@ class FuseConfig:
     block_count: int = 16000  # initial hash map capacity in blocks, preallocated (16000 x 8^3 voxels = 160 MiB); grows on demand
     edge_filter_m: float = 0.1  # flying pixels: drop pixels whose 3x3 depth range exceeds this at 1 m (scaled by depth beyond 1 m); 0 = off
     device: str = "auto"  # auto | cpu | cuda
+    # TSDF integration kernels: auto (numba on the CPU, Open3D on CUDA) | numba | open3d; the numba kernels
+    # give the same volume bit for bit with ~2x less CPU (fuse/kernels.py)
+    kernels: str = "auto"
+    threads: int = 0  # threads of the numba integration kernel; 0 = one per core
     # which frames with a pose are integrated: motion (a frame once the camera moved min_translation_m
     # or turned min_rotation_deg since the last integrated one) | all (then every stride-th)
     select: str = "all"
@@ -54,6 +58,10 @@ class FuseConfig:
             raise ValueError(f"fuse.edge_filter_m must be >= 0, got {self.edge_filter_m}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"fuse.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.kernels not in ("auto", "numba", "open3d"):
+            raise ValueError(f"fuse.kernels must be auto, numba or open3d, got {self.kernels!r}")
+        if self.threads < 0:
+            raise ValueError(f"fuse.threads must be >= 0, got {self.threads}")
         if self.select not in ("all", "motion"):
             raise ValueError(f"fuse.select must be all or motion, got {self.select!r}")
         if self.min_translation_m < 0 or self.min_rotation_deg < 0:

@@ -22,7 +22,10 @@ F-score on a noisy depth camera (fewer observations average the noise and pass
 
 Speed: only the selected frames are decoded (depth as the file's uint16, colour only when the
 mesh is coloured), in a background thread that also filters the depth and derives the colour,
-while Open3D integrates the previous frame (its kernels use every core).
+while the previous frame is integrated. On the CPU the integration, block allocation, depth filter,
+enhanced colour and mesh pieces are numba kernels (``fuse/kernels.py``, ``fuse.kernels``) that give
+Open3D's / OpenCV's results bit for bit with about half the CPU; the integration runs in
+``fuse.threads`` threads (default one per core).
 """
 
 from __future__ import annotations
@@ -74,9 +77,27 @@ def select_frames(cfg: FuseConfig, indices: np.ndarray, poses: np.ndarray) -> np
     return np.asarray(keep, np.int64)
 
 
+def _enhanced_color(frames, frame) -> np.ndarray | None:
+    """``frames.color(...)``; for a derived-colour store by the compiled one-pass kernel (the same bytes,
+    ~2x less CPU than OpenCV's three passes: :func:`.kernels.derived_color`)."""
+    raw, grey = frame.color_u8, frame.grey_u8
+    meta = getattr(frames, "meta", None) or {}
+    if (getattr(frames, "color_mode", None) == "derived" and meta.get("version") == 2 and raw is not None
+            and raw.ndim == 3 and grey is not None and grey.shape == raw.shape[:2]):
+        enh = frames.grey(frame.index)
+        if enh.shape == grey.shape:
+            try:
+                from .kernels import derived_color
+            except ImportError:
+                pass
+            else:
+                return derived_color(np.ascontiguousarray(raw), np.ascontiguousarray(grey), np.ascontiguousarray(enh))
+    return frames.color(frame.index, raw, grey)
+
+
 def _pick_color(cfg: FuseConfig, frame, frames) -> tuple[np.ndarray | None, str]:
     if cfg.color_source in ("auto", "enhanced") and frames is not None:
-        c = frames.color(frame.index, frame.color_u8, frame.grey_u8) if frame.index in frames else None
+        c = _enhanced_color(frames, frame) if frame.index in frames else None
         if c is not None:
             return c, "enhanced"
         if cfg.color_source == "enhanced" and frame.index in frames:
@@ -124,7 +145,8 @@ def fuse_frames(cfg: FuseConfig, seq, indices: np.ndarray, poses: np.ndarray, fr
     from .tsdf import TSDFVolume
 
     vol = TSDFVolume(cfg.voxel_size, cfg.trunc_voxels, cfg.depth_min, cfg.depth_max, cfg.block_resolution,
-                     cfg.block_count, cfg.edge_filter_m, with_color=cfg.color_source != "none", device=cfg.device)
+                     cfg.block_count, cfg.edge_filter_m, with_color=cfg.color_source != "none", device=cfg.device,
+                     kernels=cfg.kernels, threads=cfg.threads)
     pose_of = {int(i): p for i, p in zip(indices, poses)}
     sources: dict[str, int] = {}
     no_depth = 0
@@ -152,6 +174,22 @@ def fuse_frames(cfg: FuseConfig, seq, indices: np.ndarray, poses: np.ndarray, fr
     return vol, info
 
 
+def _warm_kernels_in_background() -> None:
+    """Load the compiled kernels (numba's cache; compiled the first time) in a thread while the
+    recording is opened and the first frame decoded, instead of on the first frame."""
+    import threading
+
+    def warm():
+        try:
+            from .kernels import warm as warm_kernels
+
+            warm_kernels()
+        except Exception as e:  # noqa: BLE001 - numba missing or a cache problem: the first frame compiles
+            log.debug("fuse kernels not warmed: %s", e)
+
+    threading.Thread(target=warm, name="fuse-warm", daemon=True).start()
+
+
 def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_dir: str | Path = ".") -> dict:
     """Fuse every frame of ``seq`` that has a pose in ``trajectory`` into ``out_dir`` (see module doc)."""
     import open3d as o3d
@@ -162,6 +200,8 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
     from .site import fit_site_frame
 
     cfg.validate()
+    if cfg.kernels != "open3d":
+        _warm_kernels_in_background()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not getattr(seq, "has_depth", False):

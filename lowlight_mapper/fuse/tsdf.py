@@ -10,6 +10,11 @@ map is grown (``reserve``) before integration; after integration every touched b
 again and any block that did not make it into the map is counted (``lost_blocks`` in the stats)
 and warned about, so a full map can never drop geometry silently.
 
+On the CPU (``kernels="auto"``/``"numba"``) the block allocation and the voxel update are the numba
+kernels of :mod:`.kernels`, which compute Open3D's volume bit for bit with ~2x less CPU; the hash
+map, the voxel buffers and the extraction stay Open3D's. ``kernels="open3d"`` (and CUDA) use
+``VoxelBlockGrid.compute_unique_block_coordinates`` / ``integrate``.
+
 Example::
 
     vol = TSDFVolume(voxel_size=0.02, depth_max=4.0)
@@ -21,7 +26,10 @@ Example::
 from __future__ import annotations
 
 import functools
+import itertools
 import logging
+import os
+import threading
 import time
 
 import numpy as np
@@ -53,19 +61,28 @@ def filter_depth(depth_m: np.ndarray, depth_min: float, depth_max: float, edge_f
 
 
 def filter_depth_u16(depth_u16: np.ndarray, depth_scale: float, depth_min: float, depth_max: float,
-                     edge_filter_m: float) -> np.ndarray:
+                     edge_filter_m: float, compiled: bool = True) -> np.ndarray:
     """:func:`filter_depth` on raw depth units (``metres = value x depth_scale``); returns uint16.
 
     The same rule in the sensor's units, without a float copy of the frame (~4x cheaper):
     out of range and flying pixels become 0. The flying-pixel test ``range > edge * max(z, 1 m)``
     (float32, as :func:`filter_depth`) is an integer comparison against a table of its threshold for
     every depth value (:func:`_flying_limits`: exact, ~40 % less CPU than computing it per pixel).
+    ``compiled``: one pass of the numba kernel (:func:`.kernels.filter_depth_u16_into`, ~3x less CPU
+    than the OpenCV passes, same pixels); False: the OpenCV passes.
     """
-    import cv2
-
     d = np.ascontiguousarray(depth_u16, dtype=np.uint16)
     lo = max(1, int(np.ceil(depth_min / depth_scale - 1e-6)))
     hi = min(65535, int(np.floor(depth_max / depth_scale + 1e-6)))
+    if compiled:
+        from .kernels import filter_depth_u16_into
+
+        out = np.empty_like(d)
+        lim = _flying_limits(float(depth_scale), float(edge_filter_m)) if edge_filter_m > 0 else _NO_LIMITS
+        filter_depth_u16_into(d, lo, hi, lim, edge_filter_m > 0, out)
+        return out
+    import cv2
+
     mask = cv2.inRange(d, lo, hi)  # 255 = valid
     out = cv2.bitwise_and(d, d, mask=mask)
     if edge_filter_m > 0:
@@ -80,6 +97,10 @@ def filter_depth_u16(depth_u16: np.ndarray, depth_scale: float, depth_min: float
         cv2.bitwise_and(flying, mask, dst=flying)
         out[flying > 0] = 0
     return out
+
+
+_NO_LIMITS = np.zeros(1, np.uint16)
+_NO_LIMITS.setflags(write=False)  # read-only as the tables: one compiled signature
 
 
 @functools.lru_cache(maxsize=16)
@@ -108,6 +129,69 @@ def resolve_device(device: str = "auto"):
     return o3c.Device("CPU:0")
 
 
+def resolve_kernels(kernels: str = "auto", device=None) -> str:
+    """``auto`` -> ``numba`` (the compiled kernels of :mod:`.kernels`) on the CPU, ``open3d`` on CUDA."""
+    if kernels not in ("auto", "numba", "open3d"):
+        raise ValueError(f"kernels must be auto, numba or open3d, got {kernels!r}")
+    on_cpu = device is None or str(device).upper().startswith("CPU")
+    if kernels == "open3d" or not on_cpu:
+        if kernels == "numba":
+            log.warning("fuse.kernels = numba runs on the CPU only; using Open3D's kernels on %s", device)
+        return "open3d"
+    try:
+        import numba  # noqa: F401
+    except ImportError:  # a hard dependency, but fusion still works without it
+        log.warning("numba is not installed: TSDF integration uses Open3D's kernels (~2x more CPU)")
+        return "open3d"
+    return "numba"
+
+
+def resolve_threads(threads: int = 0) -> int:
+    """``0`` -> one thread per core this process may run on."""
+    if threads > 0:
+        return int(threads)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_POOL = None
+_POOL_PID = None
+_POOL_LOCK = threading.Lock()
+
+
+def _split(fn, args: tuple, n: int, parts_per_thread: int = 4) -> int:
+    """``fn(*args, start, step)`` for start = 0..P-1, step P = ``n x parts_per_thread``, run by this thread
+    and n-1 pool threads that each take the next part until none is left (the kernels release the GIL;
+    a thread the reader thread or another process pre-empts takes fewer parts). Returns the sum."""
+    global _POOL, _POOL_PID
+    if n <= 1:
+        return fn(*args, 0, 1)
+    with _POOL_LOCK:
+        # a new pool after a fork too: the child has none of the parent's threads
+        if _POOL is None or _POOL._max_workers < n - 1 or _POOL_PID != os.getpid():
+            from concurrent.futures import ThreadPoolExecutor
+
+            _POOL = ThreadPoolExecutor(max_workers=n - 1, thread_name_prefix="fuse-kernel")
+            _POOL_PID = os.getpid()
+        pool = _POOL
+    n_parts = n * max(1, int(parts_per_thread))
+    counter = itertools.count()  # next() is atomic under the GIL
+
+    def worker() -> int:
+        total = 0
+        while True:
+            k = next(counter)
+            if k >= n_parts:
+                return total
+            total += fn(*args, k, n_parts)
+
+    futures = [pool.submit(worker) for _ in range(n - 1)]
+    total = worker()
+    return total + sum(f.result() for f in futures)
+
+
 class TSDFVolume:
     """A growing TSDF volume (tsdf, weight and optional colour per voxel) on one device."""
 
@@ -122,6 +206,8 @@ class TSDFVolume:
         edge_filter_m: float = 0.1,
         with_color: bool = True,
         device: str = "auto",
+        kernels: str = "auto",
+        threads: int = 0,
     ):
         import open3d as o3d
         import open3d.core as o3c
@@ -134,6 +220,8 @@ class TSDFVolume:
         self.edge_filter_m = float(edge_filter_m)
         self.with_color = bool(with_color)
         self.device = resolve_device(device)
+        self.kernels = resolve_kernels(kernels, self.device)
+        self.threads = resolve_threads(threads)
         names, dtypes, channels = ["tsdf", "weight"], [o3c.float32, o3c.float32], [1, 1]
         if with_color:
             names.append("color")
@@ -167,8 +255,6 @@ class TSDFVolume:
         differs. Returns the number of blocks the frame touched.
         """
         import cv2
-        import open3d as o3d
-        import open3d.core as o3c
 
         t0 = time.perf_counter()
         raw = np.asarray(depth_m)
@@ -192,21 +278,7 @@ class TSDFVolume:
         h, w = d.shape
         o3d_scale = 1.0 / depth_scale if units else 1.0
         d = np.ascontiguousarray(d) if d.flags.writeable else d.copy()
-        # from_numpy shares the array's memory (o3c.Tensor(array) copies it: ~1 ms per 640x480 frame);
-        # d and c stay referenced until the integration returns
-        depth_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(d)).to(self.device)
-        intr = o3c.Tensor(np.asarray(K, dtype=np.float64))
-        extr = o3c.Tensor(np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64)))
-        coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, o3d_scale, self.depth_max,
-                                                           self.trunc_voxels)
-        n_blocks = int(coords.shape[0])
-        hm = self.vbg.hashmap()
-        if hm.size() + n_blocks > hm.capacity():
-            new_cap = max(2 * hm.capacity(), hm.size() + 2 * n_blocks)
-            log.debug("TSDF hash map: %d of %d blocks used, %d needed; growing to %d",
-                      hm.size(), hm.capacity(), n_blocks, new_cap)
-            hm.reserve(new_cap)
-            self.grown += 1
+        c = None
         if self.with_color:
             if color_u8 is None:
                 c = np.full((h, w, 3), 128 if units else 0.5, np.uint8 if units else np.float32)
@@ -216,17 +288,17 @@ class TSDFVolume:
                     c = cv2.cvtColor(c, cv2.COLOR_GRAY2RGB)
                 if c.shape[:2] != (h, w):
                     c = cv2.resize(c, (w, h), interpolation=cv2.INTER_AREA)
-                if not units:  # Open3D takes (float depth, float colour) or (uint16 depth, uint8 colour)
+                # Open3D takes (float depth, float colour) or (uint16 depth, uint8 colour); the numba
+                # kernel takes uint8 colour with float depth too (and scales it as the float colour)
+                if not units and not (self.kernels == "numba" and c.dtype == np.uint8):
                     c = c.astype(np.float32) * np.float32(1.0 / 255.0)
             c = np.ascontiguousarray(c) if c.flags.writeable else c.copy()
-            color_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(c)).to(self.device)
-            self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, o3d_scale, self.depth_max,
-                               self.trunc_voxels)
+        cam_from_world = np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64))
+        K = np.asarray(K, dtype=np.float64)
+        if self.kernels == "numba":
+            n_blocks, missing = self._integrate_compiled(d, c, K, cam_from_world, o3d_scale)
         else:
-            self.vbg.integrate(coords, depth_img, intr, extr, o3d_scale, self.depth_max, self.trunc_voxels)
-        # every touched block must now be in the map; count any that is not
-        _, found = hm.find(coords)
-        missing = n_blocks - int(found.to(o3c.int64).sum().item())
+            n_blocks, missing = self._integrate_open3d(d, c, K, cam_from_world, o3d_scale)
         if missing:
             self.lost_blocks += missing
             if not self._warned_lost:
@@ -236,6 +308,96 @@ class TSDFVolume:
         self.frames += 1
         self.seconds += time.perf_counter() - t0
         return n_blocks
+
+    def _reserve(self, n_blocks: int) -> None:
+        """Grow the hash map before a frame needs more blocks than it has free (no block is ever dropped)."""
+        hm = self.vbg.hashmap()
+        if hm.size() + n_blocks > hm.capacity():
+            new_cap = max(2 * hm.capacity(), hm.size() + 2 * n_blocks)
+            log.debug("TSDF hash map: %d of %d blocks used, %d needed; growing to %d",
+                      hm.size(), hm.capacity(), n_blocks, new_cap)
+            hm.reserve(new_cap)
+            self.grown += 1
+
+    def _integrate_open3d(self, d, c, K, cam_from_world, o3d_scale) -> tuple[int, int]:
+        """Open3D's kernels (any device): (blocks touched, blocks that could not be allocated)."""
+        import open3d as o3d
+        import open3d.core as o3c
+
+        # from_numpy shares the array's memory (o3c.Tensor(array) copies it: ~1 ms per 640x480 frame);
+        # d and c stay referenced until the integration returns
+        depth_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(d)).to(self.device)
+        intr = o3c.Tensor(K)
+        extr = o3c.Tensor(cam_from_world)
+        coords = self.vbg.compute_unique_block_coordinates(depth_img, intr, extr, o3d_scale, self.depth_max,
+                                                           self.trunc_voxels)
+        n_blocks = int(coords.shape[0])
+        self._reserve(n_blocks)
+        if c is not None:
+            color_img = o3d.t.geometry.Image(o3c.Tensor.from_numpy(c)).to(self.device)
+            self.vbg.integrate(coords, depth_img, color_img, intr, intr, extr, o3d_scale, self.depth_max,
+                               self.trunc_voxels)
+        else:
+            self.vbg.integrate(coords, depth_img, intr, extr, o3d_scale, self.depth_max, self.trunc_voxels)
+        # every touched block must now be in the map; count any that is not
+        _, found = self.vbg.hashmap().find(coords)
+        return n_blocks, n_blocks - int(found.to(o3c.int64).sum().item())
+
+    def _integrate_compiled(self, d, c, K, cam_from_world, o3d_scale) -> tuple[int, int]:
+        """The numba kernels (:mod:`.kernels`, CPU): the same volume as Open3D's, bit for bit, ~2x less CPU.
+
+        Open3D's hash map still allocates the blocks and holds the voxels (its arrays are written
+        in place through numpy views), so extraction and everything after is Open3D's.
+        """
+        import open3d.core as o3c
+
+        from . import kernels as kn
+
+        f32 = np.float32
+        fx, fy, cx, cy = f32(K[0, 0]), f32(K[1, 1]), f32(K[0, 2]), f32(K[1, 2])
+        # Open3D's InverseTransformation of the extrinsic (R^T, -R^T t in float64), as its DepthTouch uses
+        r_inv = cam_from_world[:3, :3].T
+        world_from_cam = np.empty((3, 4), np.float32)
+        world_from_cam[:, :3] = r_inv
+        world_from_cam[:, 3] = -(r_inv @ cam_from_world[:3, 3])
+        vox = f32(self.voxel_size)
+        trunc = vox * f32(self.trunc_voxels)
+        dscale, dmax = f32(o3d_scale), f32(self.depth_max)
+        coords = kn.depth_touch(d, world_from_cam, fx, fy, cx, cy, dscale, dmax, trunc,
+                                vox * f32(self.block_resolution), 4)
+        n_blocks = int(coords.shape[0])
+        if n_blocks == 0:
+            return 0, 0
+        self._reserve(n_blocks)
+        hm = self.vbg.hashmap()
+        keys_t = o3c.Tensor.from_numpy(coords)
+        hm.activate(keys_t)
+        buf_t, found_t = hm.find(keys_t)
+        found = found_t.numpy()
+        bufs = buf_t.numpy()
+        missing = n_blocks - int(np.count_nonzero(found))
+        if missing:
+            bufs = bufs[found]
+        cap = int(hm.capacity())
+        # views of the hash map's buffers (re-taken every frame: growing the map moves them)
+        tsdf_t, weight_t, keys_tt = self.vbg.attribute("tsdf"), self.vbg.attribute("weight"), hm.key_tensor()
+        tsdf = tsdf_t.numpy().reshape(cap, -1)
+        weight = weight_t.numpy().reshape(cap, -1)
+        if c is not None:
+            color_t = self.vbg.attribute("color")
+            color = color_t.numpy().reshape(cap, -1, 3)
+            rgb = c
+            if c.dtype == np.uint8 and o3d_scale == 1.0 and d.dtype != np.uint16:  # float depth: Open3D's float colour
+                cin, cmul = f32(1.0 / 255.0), f32(255.0)
+            else:
+                cin, cmul = f32(1.0), f32(1.0 if c.dtype == np.uint8 else 255.0)
+        else:
+            color, rgb, cin, cmul = np.zeros((0, 1, 3), np.float32), np.zeros((1, 1, 3), np.uint8), f32(1.0), f32(1.0)
+        extr = cam_from_world[:3].astype(np.float32)
+        args = (tsdf, weight, color, bufs, keys_tt.numpy(), d, rgb, extr, fx, fy, cx, cy, vox,
+                self.block_resolution, trunc, dscale, dmax, cin, cmul)
+        _split(kn.integrate_blocks, args, min(self.threads, len(bufs)))
+        return n_blocks, missing
 
     # ---- queries -------------------------------------------------------------------------------
     @property
@@ -292,6 +454,8 @@ class TSDFVolume:
             "depth_pixels_used": self.valid_pixels,
             "depth_pixels_filtered": self.filtered_pixels,
             "device": str(self.device),
+            "kernels": self.kernels,
+            "kernel_threads": self.threads if self.kernels == "numba" else None,
             "voxel_size": self.voxel_size,
             "trunc_m": self.voxel_size * self.trunc_voxels,
         }
@@ -316,7 +480,11 @@ def canonical_mesh_order(mesh):
     # rotate each triangle so its smallest index comes first (keeps the winding), then sort rows
     k = np.argmin(F2, axis=1)
     F2 = np.stack([F2[np.arange(len(F2)), (k + j) % 3] for j in range(3)], axis=1) if len(F2) else F2
-    F2 = F2[np.lexsort(F2.T[::-1])] if len(F2) else F2
+    if len(F2) and len(V) < (1 << 21):  # rows as one int64 key: the lexicographic order, 4x faster
+        g = F2.astype(np.int64)
+        F2 = F2[np.argsort((g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2])]
+    elif len(F2):
+        F2 = F2[np.lexsort(F2.T[::-1])]
     out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V[order]), o3d.utility.Vector3iVector(F2.astype(np.int32)))
     if mesh.has_vertex_colors():
         out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
