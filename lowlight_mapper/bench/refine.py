@@ -16,7 +16,9 @@ Sequences:
 
 Our refine rows name the safeguard's decision (``accepted``; ``loops_rejected``; ``vo_kept``:
 the refinement fitted held-out tracks worse than the VO, so the VO poses were kept; ``camera_rejected``: the
-focal-length self-calibration says the camera model is off, the VO poses were kept).
+focal-length self-calibration says the camera model is off, the VO poses were kept) and the depth step's
+(``refine.depth_graph``: ``depth accepted`` / ``depth rejected``); the kitchens also show the refinement without
+the depth step (``depth_graph: never``) beside the default.
 
 Per row: frames, share of frames (COLMAP: mapped images) with a pose, ATE after Sim(3) and SE(3)
 alignment (cm), the Sim(3) scale, seconds per frame and in total. Times are wall-clock on this
@@ -71,7 +73,9 @@ def _decision(refine_dir: Path) -> str:
     except (OSError, ValueError):
         return ""
     g = st.get("safeguard", {}).get("decision")
-    return f" [{g}]" if g else ""
+    d = st.get("depth_graph", {}).get("decision")
+    tags = ([g] if g else []) + ([f"depth {d}"] if d else [])
+    return f" [{', '.join(tags)}]" if tags else ""
 
 
 def colmap_peer(frames: list[tuple[int, float, np.ndarray]], intr, work: Path, step: int = 3) -> tuple[Trajectory, dict]:
@@ -142,9 +146,17 @@ def _ours(seq, recipe, frames, work: Path) -> tuple[Trajectory, Trajectory, dict
     t2, c2 = time.perf_counter(), time.process_time()
     refine_stage(recipe.refine, seq, loop_frames, track_dir, refine_dir)
     t3, c3 = time.perf_counter(), time.process_time()
-    return (Trajectory.read_tum(track_dir / "trajectory.tum"), Trajectory.read_tum(refine_dir / "trajectory.tum"),
-            {"track_s": t1 - t0, "refine_s": t3 - t2, "track_cpu": c1 - c0, "refine_cpu": c3 - c2,
-             "decision": _decision(refine_dir)})
+    info = {"track_s": t1 - t0, "refine_s": t3 - t2, "track_cpu": c1 - c0, "refine_cpu": c3 - c2,
+            "decision": _decision(refine_dir)}
+    if recipe.refine.depth_graph != "never":  # the same refinement without the depth step, beside it
+        from dataclasses import replace
+
+        plain = work / "30_refine_no_depth"
+        t4, c4 = time.perf_counter(), time.process_time()
+        refine_stage(replace(recipe.refine, depth_graph="never"), seq, loop_frames, track_dir, plain)
+        info.update(plain_traj=Trajectory.read_tum(plain / "trajectory.tum"), plain_s=time.perf_counter() - t4,
+                    plain_cpu=time.process_time() - c4, plain_decision=_decision(plain))
+    return Trajectory.read_tum(track_dir / "trajectory.tum"), Trajectory.read_tum(refine_dir / "trajectory.tum"), info
 
 
 def _room(table: Table, work: Path, quick: bool) -> None:
@@ -165,6 +177,18 @@ def _room(table: Table, work: Path, quick: bool) -> None:
     r = _ate(Trajectory.read_tum(work / "room" / "30_refine" / "trajectory.tum"), gt)
     table.add("room-loop (synthetic)", "ours: refine" + _decision(work / "room" / "30_refine"), n, 100.0, r[0], r[1],
               r[2], r[4], dt / n, dt)
+    # with the rendered depth as the recording: loops get measured depth; depth step forced on (``always``: the
+    # camera passes its check here, so ``auto`` would not run it; judged by the held-out colour tracks)
+    from ..refine.synthetic import RenderedRGBD
+
+    for label, dg in (("ours: refine, rendered depth", "auto"),
+                      ("ours: refine + depth step (always), rendered depth", "always")):
+        od = work / "room" / f"30_refine_depth_{dg}"
+        t = time.perf_counter()
+        refine_stage(RefineConfig(depth_graph=dg), RenderedRGBD(syn), FrameStore(work / "room" / "frames"), track, od)
+        dt = time.perf_counter() - t
+        r = _ate(Trajectory.read_tum(od / "trajectory.tum"), gt)
+        table.add("room-loop (synthetic)", label + _decision(od), n, 100.0, r[0], r[1], r[2], r[4], dt / n, dt)
     fs = FrameStore(work / "room" / "frames")
     frames = [(f, fs.index[f], fs.grey(f)) for f in sorted(fs.index)]
     traj, info = colmap_peer(frames, syn.data.intrinsics, work / "room" / "colmap", step=1)
@@ -238,8 +262,12 @@ def _kitchen(table: Table, data: Path, work: Path, quick: bool, dark: bool, sche
               tm["track_s"] / nf, tm["track_s"])
     r = _ate(ref, gt)
     tot = tm["track_s"] + tm["refine_s"] + (enh_s if dark else 0.0)
-    table.add(name, "ours: " + ("enhance + " if dark else "") + "VO + refine" + tm["decision"], nf, 100 * r[3] / nf,
-              r[0], r[1], r[2], r[4], tot / nf, tot)
+    if "plain_traj" in tm:
+        p = _ate(tm["plain_traj"], gt)
+        table.add(name, f"ours: VO + refine without the depth step ({tm['plain_cpu']:.1f} s CPU)" + tm["plain_decision"],
+                  nf, 100 * p[3] / nf, p[0], p[1], p[2], p[4], tm["plain_s"] / nf, tm["plain_s"])
+    table.add(name, "ours: " + ("enhance + " if dark else "") + f"VO + refine ({tm['refine_cpu']:.1f} s CPU)"
+              + tm["decision"], nf, 100 * r[3] / nf, r[0], r[1], r[2], r[4], tot / nf, tot)
     grey = [(fr.index, fr.timestamp, fr.grey_u8) for fr in seq]
     c = time.process_time()
     traj, info = colmap_peer(grey, seq.intrinsics, sub / "colmap", step=3)
@@ -292,7 +320,9 @@ def run(args) -> list[Table]:
                        "of the 20-frame motion (cm, Sim(3) scale applied): local accuracy, which the truth's own "
                        "errors affect less than ATE. [decision]: the refine safeguard's verdict (camera_rejected: "
                        "the focal-length self-calibration moved the camera model beyond the tracks' noise, the VO "
-                       "poses are kept).")
+                       "poses are kept; depth accepted / rejected: the depth step (refine.depth_graph, each keyframe's "
+                       "depth registered to its neighbours') and its held-out verdict). The 300 kf x 200 tracks case "
+                       "has no depth images: no depth step there.")
     times.notes.append("Wall seconds over all frames of the sequence (ours: refine only; total = enhancement (dark) + "
                        "tracking + refinement), COLMAP (SIFT + sequential matching + incremental mapping on every 3rd "
                        "frame) per frame of the sequence and per image it mapped; ratio > 1: ours is cheaper. CPU "

@@ -63,6 +63,7 @@ def run(args) -> int:
             seq.close()
     print(f"refined {res['keyframes']} keyframes ({res['frames']} frames): {res['points']} points, "
           f"{res['loops_found']} loops, {res['segments_merged']} segments merged, reprojection "
-          f"{res['reproj_before_px']:.2f} -> {res['reproj_after_px']:.2f} px, safeguard {res.get('safeguard', 'off')} "
+          f"{res['reproj_before_px']:.2f} -> {res['reproj_after_px']:.2f} px, safeguard {res.get('safeguard', 'off')}, "
+          f"depth step {res.get('depth_graph', 'not run')} "
           f"in {res['seconds']:.1f} s -> {out}")
     return 0

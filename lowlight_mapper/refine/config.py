@@ -56,6 +56,30 @@ class RefineConfig:
     # image points at the border shift by more than camera_check_sigmas x the tracks' noise, the camera model is wrong
     # (e.g. 7-Scenes' assumed fx = 525: the kitchens ask for 530-537) and the VO poses are kept (decision camera_rejected)
     camera_check_sigmas: float = 3.0
+    # ---- dense-depth pose graph (refine/depthgraph.py; RGB-D with the recording's depth) -------
+    # keyframe-to-keyframe point-to-plane ICP edges (consecutive + neighbours + verified loops) in an Open3D pose
+    # graph: depth does not darken and does not depend on the colour focal length the camera check may reject.
+    # Parameters are Open3D reconstruction-system / multiway-registration defaults, not tuned per sequence.
+    depth_graph: str = "auto"  # never | auto: where the camera check rejected the BA (refines the VO poses kept) | always: also
+    # after an accepted BA (then judged by the held-out colour tracks; the demo site rejects it there)
+    depth_graph_mode: str = "window"  # window: each keyframe ICP'd to its neighbours' clouds (frame-to-local-model, KinectFusion-like)
+    # | pairs: Open3D multiway registration (pairwise ICP edges + loops, pose graph); measured worse on every sequence
+    depth_graph_window: int = 2  # window mode: the local model holds this many keyframes on each side
+    depth_graph_voxel_m: float = 0.03  # voxel of the keyframe clouds (Open3D tutorials / reconstruction system: 2-5 cm); normals from 2 x voxel
+    depth_graph_max_depth_m: float = 3.0  # depths beyond this are not used (Open3D reconstruction system: max_depth 3.0)
+    depth_graph_stride: int = 4  # back-project every n-th pixel in u and v before the voxel filter (at 525 px and 1-3 m: 0.8-2.3 cm apart, under the voxel)
+    depth_graph_source_voxel_factor: float = 2.0  # window mode: the registered keyframe's points at this x voxel (the model
+    # keeps the voxel; a coarser moving side, as Open3D's multi-scale ICP: same poses, half the time on the kitchens)
+    depth_graph_max_corr_factor: float = 1.5  # ICP correspondence distance = this x voxel (Open3D multiway: 1.5)
+    depth_graph_icp_iterations: int = 15  # point-to-plane ICP iterations per edge (Open3D: 30; edges start within mm of the VO, 15 give the same poses)
+    depth_graph_neighbours: int = 2  # pairs mode: edges to the next 1 + this many keyframes (0: consecutive only)
+    depth_graph_min_constraint: float = 0.05  # a translation direction along which fewer than this share of the matched
+    # normals point (one wall, a corridor) is degenerate: ICP keeps the start there (0: off)
+    depth_graph_min_fitness: float = 0.3  # edges whose clouds overlap less (Open3D: 0.3) are outliers
+    depth_graph_max_change_m: float = 0.05  # ICP moving an edge further than this from its start: outlier
+    depth_graph_max_change_deg: float = 3.0
+    depth_graph_loop_preference: float = 1.0  # Open3D's preference_loop_closure for the uncertain edges (line process)
+    depth_graph_tolerance: float = 0.0  # held-out keyframe pairs may be at most this much (relative) less consistent
     # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
     incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written
@@ -93,5 +117,17 @@ class RefineConfig:
             raise ValueError(f"loop_max_view_angle_deg must be in (0, 180], got {self.loop_max_view_angle_deg}")
         if self.max_iterations < 1 or self.ba_rounds < 1:
             raise ValueError("max_iterations and ba_rounds must be >= 1")
+        if not (self.depth_graph_voxel_m > 0 and self.depth_graph_max_corr_factor > 0 and self.depth_graph_stride >= 1
+                and self.depth_graph_icp_iterations >= 1 and self.depth_graph_neighbours >= 0
+                and 0 <= self.depth_graph_min_fitness <= 1 and self.depth_graph_max_change_m > 0
+                and self.depth_graph_max_change_deg > 0 and self.depth_graph_tolerance >= 0
+                and self.depth_graph_max_depth_m > self.depth_min_m and self.depth_graph_loop_preference > 0
+                and self.depth_graph_mode in ("window", "pairs") and self.depth_graph_window >= 1
+                and self.depth_graph_source_voxel_factor >= 1 and 0 <= self.depth_graph_min_constraint < 1 / 3):
+            raise ValueError("depth_graph_*: voxel, corr factor, change limits, loop preference > 0; stride, iterations >= 1; "
+                             "neighbours >= 0; window >= 1; mode window | pairs; min_fitness in [0, 1]; tolerance >= 0; "
+                             "max_depth_m > depth_min_m")
+        if self.depth_graph not in ("never", "auto", "always"):
+            raise ValueError(f"depth_graph must be never | auto | always, got {self.depth_graph!r}")
         if self.loop_min_gap_keyframes < 2 or self.loop_min_inliers < 8 or self.loop_candidates < 1:
             raise ValueError("loop_min_gap_keyframes >= 2, loop_min_inliers >= 8, loop_candidates >= 1 needed")

@@ -16,6 +16,10 @@ Steps (each logged and counted in ``stats.json``):
    (rejected -> the VO poses are kept, ``camera_rejected``); held-out tracks and step changes judge
    the result against the VO; failing with loops -> redone without them; failing without -> the VO
    poses are kept;
+4c. dense depth (:mod:`.depthgraph`, ``depth_graph``; RGB-D with the recording's depth): each keyframe's depth
+   cloud registered (point-to-plane ICP) to its neighbours' clouds; ``auto`` where the camera check rejected the
+   BA (refines the VO poses kept), judged by held-out depth pairs; ``always`` also after an accepted BA, judged by
+   the held-out colour tracks; rejected -> the poses stay;
 5. every frame with a VO pose is re-anchored to its neighbouring keyframes (relative VO motion from
    the keyframe before and after, blended by time), so the TSDF uses every frame;
 6. write ``sparse/{cameras,images,points3D}.bin``, ``sparse.ply`` (grey sampled at the
@@ -47,7 +51,7 @@ from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 3  # 3: camera-model check in the safeguard (camera_rejected)
+STAGE_VERSION = 4  # 3: camera-model check in the safeguard (camera_rejected); 4: depth refinement (depth_graph: auto)
 
 
 def _image_names(data: TrackData) -> list[str]:
@@ -295,6 +299,10 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     timings: dict = {}
     kf_poses = data.kf_world_from_cam.copy()
     depth_loader = _depth_loader(seq, data)
+    clouds: dict = {}  # keyframe -> the depth step's pixels, kept whenever a keyframe's depth is read (loops read some)
+    raw_depth_loader = depth_loader
+    if depth_loader is not None and cfg.depth_graph != "never" and data.mode == "rgbd":
+        depth_loader = _cloud_keeping_loader(depth_loader, data, cfg, clouds)
     if cfg.depth_edge_check and depth_loader is not None and data.mode == "rgbd":
         t = time.perf_counter()
         stats["depth_at_edges_dropped"] = _drop_edge_depths(data, depth_loader)
@@ -329,6 +337,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
         want_loops = cfg.loop_closure and load_grey is not None
         rec = None
         ba = None
+        detected = list(loops_all)  # every verified loop (the depth graph's loop edges, kept or not by the safeguard)
         if cfg.ba_before_loops or not want_loops:
             # ---- 3. bundle adjustment at the VO (merged) poses -----------------------------------
             t = time.perf_counter()
@@ -374,6 +383,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                     ba["reproj_after_px"] = ba2["reproj_after_px"]
                 timings["loop_ba_s" if found else "ba_s"] = round(time.perf_counter() - t, 3)
             loops_all = found
+            detected = list(found)
         stats["reproj_vo_px"] = ba["reproj_before_px"]
         # ---- 4b. safeguard: never worse than VO ----------------------------------------------------
         if cfg.safeguard:
@@ -383,6 +393,21 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             stats["safeguard"] = guard
             timings["safeguard_s"] = round(time.perf_counter() - t, 3)
         stats["loops_found"] = len(loops_all)
+        # ---- 4c. dense-depth refinement (RGB-D) ----------------------------------------------------
+        rejected = stats.get("safeguard", {}).get("decision") == "camera_rejected"
+        if cfg.depth_graph == "always" or (cfg.depth_graph == "auto" and rejected):
+            t = time.perf_counter()
+            res = _depth_graph(cfg, data, kf_poses, raw_depth_loader, detected, loops_all, model, rec,
+                               stats.get("safeguard"), clouds)
+            if res is not None:
+                kf_poses, stats["depth_graph"] = res
+                if stats["depth_graph"]["decision"] == "accepted":  # the model holds the poses written
+                    rec, st, _ = _build_only(model, kf_poses)
+                    ba = dict(ba, reproj_after_px=mean_reprojection_error(rec))
+            timings["depth_graph_s"] = round(time.perf_counter() - t, 3)
+        elif cfg.depth_graph == "auto":
+            log.info("depth graph: not run (auto: only where the camera check rejects the BA; it was %s)",
+                     stats.get("safeguard", {}).get("decision", "not judged"))
     model_out = export_model(rec, K)
     stats.update({"points": int(model_out.num_points3D()), "observations": int(model_out.compute_num_observations()),
                   "tracks_triangulated": int(st.points), "tracks_rejected": int(st.tracks_rejected),
@@ -418,8 +443,56 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
             "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
             "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
             "safeguard": stats.get("safeguard", {}).get("decision", "off"),
+            "depth_graph": stats.get("depth_graph", {}).get("decision", "not run"),
             "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
                       "loops.txt", "stats.json"]}
+
+
+def _cloud_keeping_loader(depth_loader, data: TrackData, cfg: RefineConfig, kept: dict):
+    """``depth_loader`` that also keeps the pixels the depth step uses (1/16 of the image), so no depth is read twice."""
+    from .depthgraph import strided_depth
+
+    def load(k: int):
+        d = depth_loader(k)
+        if k not in kept:
+            kept[k] = None if d is None else strided_depth(d, cfg)
+        return d
+
+    return load
+
+
+def _depth_graph(cfg: RefineConfig, data: TrackData, kf_poses, depth_loader, detected, loops_in_poses, model, rec,
+                 guard: dict | None, clouds: dict | None = None):
+    """Step 4c: the dense-depth refinement on the poses the BA / safeguard kept; None (logged) when it cannot run.
+
+    Judged against its input by the held-out colour tracks where the camera model passed its check (colour
+    evidence is then unbiased), else (``camera_rejected``: the colour focal is off, reprojection would penalise
+    any depth-based pose) by held-out depth pairs."""
+    from .depthgraph import refine_with_depth_graph
+
+    if data.mode != "rgbd":
+        log.info("depth graph: skipped (monocular recording: no depth)")
+        return None
+    if depth_loader is None:
+        log.info("depth graph: skipped (no depth images: the recording is needed, e.g. --recording)")
+        return None
+    kept = {id(lp) for lp in loops_in_poses}
+    in_poses = [lp for lp in detected if id(lp) in kept]
+    not_in = [lp for lp in detected if id(lp) not in kept]
+    # loops the poses hold start from the poses; loops the safeguard dropped start from their measured pose
+    judge_colour = None
+    held = model.held_out()
+    camera_ok = guard is not None and guard.get("camera", {"ok": True}).get("ok", True) \
+        and guard.get("decision") != "camera_rejected"
+    if cfg.safeguard and camera_ok and held is not None:
+        intr_rec = _camera_of(rec, data)
+        kf_in = kf_poses.copy()
+
+        def judge_colour(poses):
+            return judge(cfg, intr_rec, kf_in, poses, data.kf_segment, held, intr_refined=intr_rec)
+
+    return refine_with_depth_graph(cfg, data.intrinsics, kf_poses, data.kf_segment, depth_loader, in_poses,
+                                   loops_measured=not_in, judge_colour=judge_colour, clouds=clouds)
 
 
 def _too_few_keyframes(track_dir: Path) -> int | None:

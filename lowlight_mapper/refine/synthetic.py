@@ -134,6 +134,45 @@ class SyntheticTrack:
         return out
 
 
+@dataclass
+class _RenderedFrame:
+    index: int
+    timestamp: float
+    grey_u8: np.ndarray
+    depth_m: np.ndarray
+
+
+class RenderedRGBD:
+    """The synthetic walk as a random-access RGB-D recording (what ``refine_stage`` reads as ``seq``): frame ``f``
+    ray-cast at its true pose, depth with Kinect-like noise (std ``depth_noise_z2 x z^2`` metres, fixed seed per
+    frame); only what refinement reads (``grey_u8``, ``depth_m``) is there."""
+
+    has_depth = True
+    random_access = True
+
+    def __init__(self, syn: "SyntheticTrack", depth_noise_z2: float = 0.0015, seed: int = 0):
+        self.syn = syn
+        self.intrinsics = syn.data.intrinsics
+        self.depth_noise_z2 = depth_noise_z2
+        self.seed = seed
+        self.groundtruth = syn.groundtruth
+
+    def __len__(self) -> int:
+        return len(self.syn.groundtruth)
+
+    def __getitem__(self, f: int) -> _RenderedFrame:
+        f = int(f)
+        if not 0 <= f < len(self):
+            raise IndexError(f)
+        grey, depth = self.syn.room.render(self.intrinsics, self.syn.groundtruth.world_from_cam[f])
+        rng = np.random.default_rng((self.seed, f))
+        depth = depth + rng.normal(0.0, 1.0, depth.shape).astype(np.float32) * np.float32(self.depth_noise_z2) * depth ** 2
+        return _RenderedFrame(f, float(self.syn.groundtruth.timestamps[f]), grey, depth.astype(np.float32))
+
+    def close(self) -> None:
+        pass
+
+
 def _noise_pose(rng, rot_sigma, trans_sigma, rot_bias, trans_bias) -> np.ndarray:
     return make_pose(so3_exp(rng.normal(0, rot_sigma, 3) + rot_bias), rng.normal(0, trans_sigma, 3) + trans_bias)
 
