@@ -483,7 +483,9 @@ def run_pipeline(
         if not dry_run:
             passive_openmp()
         if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
-            warm_imports()
+            # the fusion's compiled kernels: ~0.3 s from numba's cache, or compiled here (~7 s of CPU,
+            # off the critical path) on the first run after an install
+            warm_imports(calls=("lowlight_mapper.fuse.kernels:warm",) if rec.fuse.kernels != "open3d" else ())
         if not dry_run:
             atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
         digests = recording_digest(recording)
@@ -759,7 +761,7 @@ def warm_later() -> None:
 
 
 def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = WARM_LATER,
-                 later_timeout_s: float = 60.0) -> None:
+                 later_timeout_s: float = 60.0, calls: Iterable[str] = ()) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
     Loading torch, Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
@@ -768,7 +770,9 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
     once :func:`warm_later` is called (or after ``later_timeout_s``). A module a stage imports while
     the thread is still on it is simply waited for (Python's per-module import lock), and a stage
     that needs a ``later`` module earlier imports it itself. Open3D is imported without dash and
-    plotly (:func:`defer_open3d_plotly`). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
+    plotly (:func:`defer_open3d_plotly`). ``calls``: ``"module:function"`` names called after the
+    imports (e.g. loading the fusion's compiled kernels, or compiling them on the first run after an
+    install). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
     """
     global _warmed, _warm_gate
     if _warmed:
@@ -803,6 +807,12 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
                 il.import_module(m)
             except Exception as e:  # noqa: BLE001 - a stage that needs it reports the failure itself
                 log.debug("warm import of %s failed: %s", m, e)
+        for c in calls:
+            mod, _, fn = c.partition(":")
+            try:
+                getattr(il.import_module(mod), fn)()
+            except Exception as e:  # noqa: BLE001 - the stage that needs it does the work itself
+                log.debug("warm call %s failed: %s", c, e)
         WARM_STATS["cpu_s"] = round(time.thread_time() - t0, 3)
         log.debug("warm imports done: %.2f s of CPU (charged to the stages that were running)", WARM_STATS["cpu_s"])
 
