@@ -63,12 +63,28 @@ def read_pose_txt(path: Path) -> np.ndarray:
 
 
 def register_depth(depth_m: np.ndarray, K_depth: Intrinsics, K_color: Intrinsics,
-                   color_from_depth: np.ndarray) -> np.ndarray:
+                   color_from_depth: np.ndarray, compiled: bool = True) -> np.ndarray:
     """Reproject a depth map (metres) from the depth camera into the colour camera.
 
     Forward splatting to the nearest colour pixel with a z-buffer (the nearest surface wins);
-    pixels nothing lands on are 0. Returns (H_c, W_c) float32 metres. ~20 ms for 640x480.
+    pixels nothing lands on are 0. Returns (H_c, W_c) float32 metres. ``compiled``: one pass of the
+    numba kernel (:func:`.kernels.register_depth_into`, bit-identical, ~1.5 ms for 640x480);
+    False (or without numba): the numpy version (~20-25 ms).
     """
+    if compiled:
+        try:
+            from .kernels import register_depth_into
+        except ImportError:  # numba is a dependency; the numpy path still works without it
+            compiled = False
+    if compiled:
+        f = np.float32
+        R = np.ascontiguousarray(color_from_depth[:3, :3], dtype=np.float32)
+        t = np.ascontiguousarray(color_from_depth[:3, 3], dtype=np.float32)
+        out = np.zeros((K_color.height, K_color.width), np.float32)
+        return register_depth_into(np.ascontiguousarray(depth_m, dtype=np.float32), f(1.0 / K_depth.fx),
+                                   f(1.0 / K_depth.fy), f(K_depth.cx), f(K_depth.cy), R, t,
+                                   bool(np.allclose(R, np.eye(3), atol=0)), f(K_color.fx), f(K_color.fy),
+                                   f(K_color.cx), f(K_color.cy), out)
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u].astype(np.float32)
     hc, wc = K_color.height, K_color.width
