@@ -46,3 +46,26 @@ def test_compiled_registration_on_the_kitchen(shared_data):
         a = register_depth(d, seq.K_depth, seq.intrinsics, seq._color_from_depth)
         b = register_depth(d, seq.K_depth, seq.intrinsics, seq._color_from_depth, compiled=False)
         assert np.array_equal(a, b)
+
+
+def test_sevenscenes_partial_reads_match_full_frames(shared_data):
+    from lowlight_mapper.config import load_recipe
+    from lowlight_mapper.io.open import open_sequence
+    from lowlight_mapper.io.stream import read_frames
+
+    seq = open_sequence(shared_data / "redkitchen_0000_0499", load_recipe("sevenscenes", ["reader.stop=6"]))
+    assert seq.partial_random_access
+    full = {f.index: f for f in seq}
+    depth_only = list(read_frames(seq, [1, 4], color=False, depth=True))
+    assert [f.index for f in depth_only] == [1, 4]
+    for f in depth_only:
+        assert f.color_u8 is None and f.grey_u8 is None
+        assert np.array_equal(f.depth_m, full[f.index].depth_m)
+        assert np.array_equal(f.world_from_cam_gt, full[f.index].world_from_cam_gt)
+    colour_only = list(read_frames(seq, None, color=True, depth=False))
+    assert len(colour_only) == 6
+    for f in colour_only:
+        assert f.depth_m is None
+        assert np.array_equal(f.grey_u8, full[f.index].grey_u8)
+    with pytest.raises(IndexError):
+        list(seq.iter_frames([6]))

@@ -67,6 +67,9 @@ class Sequence(ABC):
     #: ``"rgbd"`` (colour + depth) or ``"mono"``
     sensor: str = "mono"
     random_access: bool = True
+    #: ``iter_frames([i], color=False, ...)`` reads one frame's depth cheaply (no colour decode, no
+    #: re-opening of the file): the refine stage's keyframe depth reads use it when set
+    partial_random_access: bool = False
 
     def __init__(self, path: Path, intrinsics: Intrinsics, timestamps: np.ndarray, streams: tuple[str, ...]):
         self.path = Path(path)

@@ -120,6 +120,7 @@ def register_depth(depth_m: np.ndarray, K_depth: Intrinsics, K_color: Intrinsics
 class SevenScenesSequence(Sequence):
     format = "7scenes"
     sensor = "rgbd"
+    partial_random_access = True  # one PNG per stream: depth alone skips the colour JPEG/PNG
 
     def __init__(self, path: str | Path, recipe=None):
         root = Path(path)
@@ -212,15 +213,33 @@ class SevenScenesSequence(Sequence):
         self.extra = {"depth_intrinsics": K_depth.to_dict(), "depth_registered": self.registered,
                       "depth_to_color_x_m": baseline}
 
-    def _load(self, index: int) -> Frame:
+    def iter_frames(self, indices=None, color: bool = True, depth: bool = True, depth_as_u16: bool = False):
+        """Frames ``indices`` (default: all; ascending) decoding only the streams asked for.
+
+        ``color=False`` yields frames without colour and grey (depth only: the track stage with an
+        enhanced FrameStore, the refine stage's depth reads), ``depth=False`` skips the depth PNG
+        and its registration (the enhance stage). ``depth_as_u16`` is a hint this reader ignores
+        (registered depth is metres).
+        """
+        n = len(self)
+        pos = range(n) if indices is None else sorted({int(i) for i in indices})
+        for p in pos:
+            if not 0 <= p < n:
+                raise IndexError(f"frame index {p} out of range (0..{n - 1})")
+            yield self._load(p, color=color, depth=depth)
+
+    def _load(self, index: int, color: bool = True, depth: bool = True) -> Frame:
         i = self._ids[index]
-        color = read_image(self._color[index], "color")
         k = self.intrinsics
-        if color.shape[:2] != (k.height, k.width):
-            raise InputError(self._color[index], f"image is {color.shape[1]}x{color.shape[0]}, expected {k.width}x{k.height}")
-        if not self._have_depth:
-            return Frame(index, float(self.timestamps[index]), k, color_u8=color, world_from_cam_gt=self._gt[index],
-                         meta={"source_index": int(self._source_index[index]), "frame_id": i})
+        meta = {"source_index": int(self._source_index[index]), "frame_id": i}
+        rgb = None
+        if color:
+            rgb = read_image(self._color[index], "color")
+            if rgb.shape[:2] != (k.height, k.width):
+                raise InputError(self._color[index], f"image is {rgb.shape[1]}x{rgb.shape[0]}, expected {k.width}x{k.height}")
+        if not self._have_depth or not depth:
+            return Frame(index, float(self.timestamps[index]), k, color_u8=rgb, world_from_cam_gt=self._gt[index],
+                         meta=meta)
         dpath = self.path / f"frame-{i:06d}.depth.png"
         d = read_image(dpath, "depth")
         if d.shape != (self.K_depth.height, self.K_depth.width):
@@ -228,8 +247,8 @@ class SevenScenesSequence(Sequence):
         depth_m = d.astype(np.float32) * np.float32(self.depth_scale)
         if self.registered:
             depth_m = register_depth(depth_m, self.K_depth, k, self._color_from_depth)
-        return Frame(index, float(self.timestamps[index]), k, color_u8=color, depth_m=depth_m,
-                     world_from_cam_gt=self._gt[index], meta={"source_index": int(self._source_index[index]), "frame_id": i})
+        return Frame(index, float(self.timestamps[index]), k, color_u8=rgb, depth_m=depth_m,
+                     world_from_cam_gt=self._gt[index], meta=meta)
 
 
 def write_sevenscenes_folder(frames, out_dir: Path, intrinsics: Intrinsics, progress_desc: str = "write 7scenes",

@@ -298,7 +298,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                    "segments_in": int(len(data.segments)), "loops_found": 0, "segments_merged": 0}
     timings: dict = {}
     kf_poses = data.kf_world_from_cam.copy()
-    depth_loader = _depth_loader(seq, data)
+    depth_loader = _depth_loader(seq, data, depth_only=frames is not None)
     clouds: dict = {}  # keyframe -> the depth step's pixels, kept whenever a keyframe's depth is read (loops read some)
     raw_depth_loader = depth_loader
     if depth_loader is not None and cfg.depth_graph != "never" and data.mode == "rgbd":
@@ -670,11 +670,16 @@ def _grey_loader(frames, seq=None, data: TrackData | None = None):
 _last_frame: dict = {}  # one frame of one sequence: grey and depth of a keyframe are read once, not twice
 
 
-def _read_frame(seq, f: int):
-    key = (id(seq), int(f))
+def _read_frame(seq, f: int, depth_only: bool = False):
+    """Frame ``f`` of ``seq`` (the last one read is kept); ``depth_only``: without decoding colour
+    where the reader can skip it (grey then comes from the enhanced FrameStore)."""
+    key = (id(seq), int(f), bool(depth_only))
     if _last_frame.get("key") != key:
         try:
-            fr = seq[int(f)]
+            if depth_only and getattr(seq, "partial_random_access", False):
+                fr = next(iter(seq.iter_frames([int(f)], color=False, depth=True)), None)
+            else:
+                fr = seq[int(f)]
         except (IndexError, TypeError):
             return None
         _last_frame.clear()
@@ -682,13 +687,13 @@ def _read_frame(seq, f: int):
     return _last_frame["frame"]
 
 
-def _depth_loader(seq, data: TrackData):
+def _depth_loader(seq, data: TrackData, depth_only: bool = False):
     if seq is None or not getattr(seq, "has_depth", False) or not getattr(seq, "random_access", False):
         return None
     intr = data.intrinsics
 
     def load(k: int):
-        fr = _read_frame(seq, int(data.kf_frames[k]))
+        fr = _read_frame(seq, int(data.kf_frames[k]), depth_only)
         if fr is None:
             return None
         d = fr.depth_m
