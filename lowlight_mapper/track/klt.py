@@ -95,8 +95,11 @@ class KLTFrontEnd:
         self.prev_pyr = None
         self.prev_grey = None
         self.lk_criteria = None
+        self._pending = None  # (future of detect(), n_tracked) while a deferred detection runs
+        self._pool = None
 
     def reset(self) -> None:
+        self.complete()
         self.ids, self.uv = _empty()
         self.prev_pyr = None
         self.prev_grey = None
@@ -109,6 +112,7 @@ class KLTFrontEnd:
 
     def set_tracks(self, ids: np.ndarray, uv: np.ndarray) -> None:
         """Replace the live tracks (relocalisation); the image of the last :meth:`track` stays the reference."""
+        self.complete()
         self.ids = np.asarray(ids, np.int64).copy()
         self.uv = np.asarray(uv, np.float32).reshape(-1, 2).copy()
 
@@ -178,7 +182,17 @@ class KLTFrontEnd:
         return cand[sel].astype(np.float32)
 
     # ---- per frame ---------------------------------------------------------------------------
-    def track(self, grey: np.ndarray) -> Tracks:
+    def track(self, grey: np.ndarray, defer_detection: bool = False) -> Tracks:
+        """Track the live corners into ``grey`` and replenish them to ``max_corners``.
+
+        ``defer_detection``: the Shi-Tomasi detection of the new corners (~5 ms at 640x480) runs in
+        a worker thread (OpenCV releases the GIL) and the returned :class:`Tracks` hold only the
+        tracked corners; :meth:`complete` appends the new ones (same corners, ids and order as
+        without deferring). A back end does its pose estimation on the tracked corners meanwhile
+        (new corners have no 3-D point yet) and calls :meth:`complete` before it needs the full
+        set; :meth:`drop` of tracked ids before that is fine.
+        """
+        self.complete()
         grey = np.ascontiguousarray(grey)
         if self.prev_grey is not None and self.prev_grey.shape != grey.shape:
             log.warning("image size changed from %s to %s: tracks restart", self.prev_grey.shape, grey.shape)
@@ -193,13 +207,32 @@ class KLTFrontEnd:
         else:
             self.ids, self.uv = _empty()
         need = self.cfg.max_corners - len(self.ids)
+        self.prev_pyr = pyr
+        self.prev_grey = grey
+        if defer_detection and need > 0:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="klt-detect")
+            self._pending = self._pool.submit(self.detect, grey, self.uv.copy(), need)
+            return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, 0)
         new = self.detect(grey, self.uv, need)
+        self._append(new)
+        return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, len(new))
+
+    def _append(self, new: np.ndarray) -> None:
         if len(new):
             self.ids = np.concatenate([self.ids, self.new_ids(len(new))])
             self.uv = np.concatenate([self.uv, new]).astype(np.float32)
-        self.prev_pyr = pyr
-        self.prev_grey = grey
-        return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, len(new))
+
+    def complete(self) -> int:
+        """Finish a deferred detection (see :meth:`track`): append its corners; returns how many."""
+        fut, self._pending = self._pending, None
+        if fut is None:
+            return 0
+        new = fut.result()
+        self._append(new)
+        return len(new)
 
     def flow_from(self, grey_a: np.ndarray, uv_a: np.ndarray, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Track points of an older image (a keyframe) into the last tracked image: relocalisation."""

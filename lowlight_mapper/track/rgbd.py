@@ -83,6 +83,7 @@ class RGBDTracker(TrackerBase):
     """Metric RGB-D visual odometry (see the module docstring)."""
 
     mode = "rgbd"
+    defer_detection = True  # PnP + the depth refinement run while the new corners are detected
 
     def __init__(self, cfg: TrackConfig, intrinsics: Intrinsics):
         if cfg.rgbd_ransac_threshold_px > 0:
@@ -299,6 +300,8 @@ class RGBDTracker(TrackerBase):
         ids, uv = tr.ids, tr.uv
 
         def start_segment():
+            self.fe.complete()
+            ids, uv = self.fe.ids, self.fe.uv
             start = np.eye(4) if self.last_pose is None else self.last_pose
             d = sample_depth(depth_m, uv, cfg.depth_min_m, cfg.depth_max_m) if depth_m is not None else np.zeros(len(ids))
             if (d > 0).sum() < cfg.min_inliers and self.segment >= 0:
@@ -330,6 +333,7 @@ class RGBDTracker(TrackerBase):
                 pose = refine_pose_rgbd(self.K, obj[inl], img[inl], d_cur, pose, cfg.depth_weight,
                                         huber_px=cfg.ransac_threshold_px)
         source = "pnp" if pose is not None else ""
+        self.fe.complete()  # the new corners of this frame (detected meanwhile in the front end's thread)
         if weak and cfg.icp_fallback and depth_m is not None and self.lost_count == 0:
             kf = self.recent_keyframes(1)
             init = pose if pose is not None else pred

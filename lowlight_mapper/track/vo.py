@@ -241,6 +241,10 @@ class TrackerBase:
     """Front end, keyframes, statuses and segments; back ends fill in the geometry."""
 
     mode = "?"
+    #: the back end estimates the pose from the tracked corners while the front end's detection of new
+    #: corners runs in a worker thread (``KLTFrontEnd.track(defer_detection=True)``); it calls
+    #: ``self.fe.complete()`` before it uses the full set
+    defer_detection = False
 
     def __init__(self, cfg: TrackConfig, intrinsics: Intrinsics):
         self.cfg = cfg
@@ -264,9 +268,10 @@ class TrackerBase:
 
         t0 = time.perf_counter()
         seed_rng(self.cfg.seed * 1000003 + index)
-        tr = self.fe.track(grey)
+        tr = self.fe.track(grey, defer_detection=True) if self.defer_detection else self.fe.track(grey)
 
         def done(status, pose, keyframe=False, inliers=0, parallax=0.0, source=""):
+            self.fe.complete()  # a deferred detection belongs to this frame's counts
             r = FrameResult(index, timestamp, status, self.segment, keyframe, len(self.fe.ids), tr.n_tracked, inliers,
                             parallax, (time.perf_counter() - t0) * 1000.0, pose, source)
             self.results.append(r)
