@@ -11,7 +11,7 @@ from lowlight_mapper.geometry import Trajectory, invert_pose
 from lowlight_mapper.io.framestore import FrameStore
 from lowlight_mapper.refine.config import RefineConfig
 from lowlight_mapper.refine.loops import Loop, loop_candidate_pairs
-from lowlight_mapper.refine.safeguard import holdout_mask, judge, step_changes, track_consistency
+from lowlight_mapper.refine.safeguard import camera_decision, holdout_mask, judge, step_changes, track_consistency
 from lowlight_mapper.refine.stage import refine_stage
 from lowlight_mapper.refine.synthetic import make_synthetic_track
 
@@ -204,3 +204,53 @@ def test_camera_check_keeps_the_vo_when_the_focal_length_is_off(tmp_path):
     assert json.loads((tmp_path / "out_off" / "stats.json").read_text())["safeguard"]["decision"] != "camera_rejected"
     with pytest.raises(ValueError):
         RefineConfig(camera_check_sigmas=0).validate()
+    with pytest.raises(ValueError):
+        RefineConfig(camera_check_tolerance=-0.01).validate()
+
+
+def test_camera_check_accepts_a_small_self_calibration_bias(tmp_path):
+    """A camera 0.5 % off (the size of the self-calibration's own bias on exactly known synthetic cameras, e.g. the
+    demo site at enhancer downscale 16) is within the 1 % tolerance: the BA is kept and lowers ATE, although the
+    shift at the image border is beyond 3 x the tracks' noise (the session-3 rule rejected such cameras)."""
+    import dataclasses
+
+    from lowlight_mapper.geometry import Intrinsics
+    from lowlight_mapper.refine.trackdir import write_track_dir
+
+    true = Intrinsics(640, 480, 520.0, 520.0, 319.5, 239.5)
+    syn = make_synthetic_track(n_frames=150, mode="rgbd", seed=5, laps=0.8, drift_trans=0.006, intrinsics=true,
+                               pixel_noise=0.3)
+    off = dataclasses.replace(true, fx=true.fx * 1.005, fy=true.fy * 1.005)
+    track = write_track_dir(dataclasses.replace(syn.data, intrinsics=off), tmp_path / "track")
+    refine_stage(RefineConfig(loop_closure=False), None, None, track, tmp_path / "out")
+    sg = json.loads((tmp_path / "out" / "stats.json").read_text())["safeguard"]
+    cam = sg["camera"]
+    assert sg["decision"] == "accepted" and cam["ok"], cam
+    assert 0.3 < max(cam["focal_error_pct"]) < 0.8, cam  # the data see the 0.5 %
+    assert cam["border_shift_px"] > 3 * cam["noise_px"], cam  # ... beyond the noise: the old rule would reject
+    assert len(cam["halves_spread_pct"]) == 2 and max(cam["halves_spread_pct"]) < 1.0, cam  # the split test ran
+    good = Trajectory.read_tum(tmp_path / "out" / "trajectory.tum")
+    assert _ate(good, syn.groundtruth) < 0.8 * _ate(syn.data.trajectory, syn.groundtruth)
+
+
+def test_camera_decision_rule():
+    """The rule on the numbers measured on the benchmark sequences (docs/notes/refine.md, session 4b)."""
+    cfg = RefineConfig()
+    f0 = (525.0, 525.0)
+    # 500 lit kitchen frames: 1.1 / 2.0 % off -> rejected as off
+    d = camera_decision(cfg, 640, 480, f0, (530.8, 535.4), 0.346)
+    assert not d["ok"] and d["reason"] == "off" and d["limit_pct"] == [1.0, 1.0]
+    # 150 lit frames: the full fit passes (0.3 / 0.5 %), the halves disagree (fx -1.2 % vs +1.5 %): undetermined
+    d = camera_decision(cfg, 640, 480, f0, (523.2, 527.7), 0.332, halves=((518.6, 526.6), (533.1, 524.0)))
+    assert not d["ok"] and d["reason"] == "undetermined" and d["halves_spread_pct"][0] > 1.0
+    assert camera_decision(cfg, 640, 480, f0, (523.2, 527.7), 0.332)["ok"]  # without the split it would pass
+    # demo site at downscale 16, exact camera 615: 0.1 / 0.5 % -> accepted; the old rule (3 sigma only) rejected it
+    f0 = (615.0, 615.0)
+    d = camera_decision(cfg, 640, 480, f0, (614.4, 612.0), 0.274, halves=((614.1, 611.2), (616.0, 614.3)))
+    assert d["ok"] and d["reason"] == ""
+    assert not camera_decision(RefineConfig(camera_check_tolerance=0.0), 640, 480, f0, (614.4, 612.0), 0.274)["ok"]
+    # noisy tracks on a small image: the noise floor (3 x 1.0 px at 120 px half height = 2.5 %) decides
+    d = camera_decision(cfg, 320, 240, (260.0, 260.0), (260.0, 264.0), 1.0)
+    assert d["ok"] and d["limit_pct"][1] == pytest.approx(2.5)
+    # a failed trial (nan) cannot reject
+    assert camera_decision(cfg, 640, 480, f0, (float("nan"), 615.0), 0.3)["ok"]

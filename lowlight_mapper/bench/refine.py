@@ -319,8 +319,8 @@ def run(args) -> list[Table]:
                        "images it was given). Ours includes tracking (and enhancement for dark). RPE 20: RMS error "
                        "of the 20-frame motion (cm, Sim(3) scale applied): local accuracy, which the truth's own "
                        "errors affect less than ATE. [decision]: the refine safeguard's verdict (camera_rejected: "
-                       "the focal-length self-calibration moved the camera model beyond the tracks' noise, the VO "
-                       "poses are kept; depth accepted / rejected: the depth step (refine.depth_graph, each keyframe's "
+                       "the focal-length self-calibration did not confirm the camera to 1 % (focal off, or its two "
+                       "halves of the walk disagree), the VO poses are kept; depth accepted / rejected: the depth step (refine.depth_graph, each keyframe's "
                        "depth registered to its neighbours') and its held-out verdict). The 300 kf x 200 tracks case "
                        "has no depth images: no depth step there.")
     times.notes.append("Wall seconds over all frames of the sequence (ours: refine only; total = enhancement (dark) + "

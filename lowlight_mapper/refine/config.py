@@ -52,10 +52,16 @@ class RefineConfig:
     holdout_fraction: float = 0.05  # share of tracks kept out of BA to judge it (0: no held-out check)
     holdout_tolerance: float = 0.02  # refined poses may fit the held-out tracks at most this much (relative) worse
     max_step_change_sigmas: float = 5.0  # a keyframe step may change by at most this many VO sigmas (pgo_sigma_m/deg)
-    camera_check: bool = True  # RGB-D: after BA, free the focal length once (self-calibration); if the data move it so far that
-    # image points at the border shift by more than camera_check_sigmas x the tracks' noise, the camera model is wrong
-    # (e.g. 7-Scenes' assumed fx = 525: the kitchens ask for 530-537) and the VO poses are kept (decision camera_rejected)
-    camera_check_sigmas: float = 3.0
+    camera_check: bool = True  # RGB-D: after BA, free the focal length once (self-calibration, safeguard.camera_check); the
+    # BA is kept only where the data confirm the camera to camera_check_tolerance: the focal they prefer is within it
+    # (7-Scenes' assumed fx = 525: the 500-frame kitchens ask for +1.1..+3.9 %) and, with camera_check_split, the two
+    # halves of the walk determine it to within it; else the VO poses are kept (decision camera_rejected)
+    camera_check_tolerance: float = 0.01  # relative focal error the BA may live with: the accuracy of nominal / factory
+    # intrinsics (~1 %), and above the self-calibration's own bias on exactly known synthetic cameras (0.1-0.7 %)
+    camera_check_sigmas: float = 3.0  # noise floor of that limit: a border shift under this x the tracks' reprojection
+    # noise is not resolvable either (binds only for noisy tracks on small images: 0.35 px at 640 x 480 -> 0.44 %)
+    camera_check_split: bool = True  # also self-calibrate each half of the keyframes: when they differ by more than 2 x
+    # the tolerance, the data do not determine the focal well enough to confirm it (lit 150-frame kitchen) -> rejected
     # ---- dense-depth pose graph (refine/depthgraph.py; RGB-D with the recording's depth) -------
     # keyframe-to-keyframe point-to-plane ICP edges (consecutive + neighbours + verified loops) in an Open3D pose
     # graph: depth does not darken and does not depend on the colour focal length the camera check may reject.
@@ -109,6 +115,9 @@ class RefineConfig:
             raise ValueError("holdout_fraction in [0, 0.5), holdout_tolerance >= 0, max_step_change_sigmas > 0 needed")
         if not self.camera_check_sigmas > 0:
             raise ValueError(f"camera_check_sigmas must be > 0, got {self.camera_check_sigmas}")
+        if not 0 <= self.camera_check_tolerance < 0.5:
+            raise ValueError(f"camera_check_tolerance must be in [0, 0.5) (relative focal error), got "
+                             f"{self.camera_check_tolerance}")
         if self.threads == 0 or self.threads < -1:
             raise ValueError(f"threads must be >= 1 or -1 (all cores), got {self.threads}")
         if not self.function_tolerance >= 0 or self.loop_search_radius < 0 or self.loop_drift_fraction < 0:

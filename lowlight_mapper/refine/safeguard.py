@@ -20,13 +20,31 @@ that BA does not optimise:
 * **Camera model** (RGB-D, :func:`camera_check`). Bundle adjustment over long keyframe baselines
   is only as good as the camera model; the VO, which registers each frame to nearby keyframes
   with dense depth, is much less sensitive to a wrong focal length. After BA the focal lengths are
-  freed once (a short self-calibration BA on a copy). If the data move them so far that a point at
-  the image border shifts by more than ``cfg.camera_check_sigmas`` times the tracks' own noise
-  (robust spread of the reprojection residuals), the model is rejected and the VO poses are kept
-  (``camera_rejected``; the focal lengths the data prefer are in ``stats.json``). Measured: the
-  7-Scenes kitchen with the conventional fx = 525 asks for 530-537 (3-6 px at the border, noise
-  0.4 px) and BA there raised ATE on every variant (lit, dark, dim-to-dark; 0.04-0.9 cm); the
-  synthetic recordings, whose intrinsics are exact, move by under 1 px and BA lowers ATE there.
+  freed once (a short self-calibration BA on a copy) and the BA is kept only where the data
+  *confirm* the camera to ``cfg.camera_check_tolerance`` (1 %, relative focal error):
+
+  1. the focal they prefer is within the tolerance on both axes (the limit is never below
+     ``cfg.camera_check_sigmas`` x the tracks' reprojection noise at the image border: a smaller
+     shift could not be told from noise), and
+  2. (``cfg.camera_check_split``) self-calibrating the first and the second half of the keyframes
+     separately gives focals that differ by at most twice the tolerance, i.e. the estimate's
+     spread (half their difference) is within it: the data determine the focal well enough to
+     vouch for the camera.
+
+  Why a tolerance and not a significance test: with thousands of observations the self-calibration
+  resolves the focal far below the per-observation noise, so *any* shift is statistically
+  significant; what it cannot resolve is its own bias (unmodelled effects, depth noise, scene
+  layout), measured at 0.1-0.7 % on the synthetic recordings whose camera is exact (demo site at
+  enhancer downscale 8 and 16, room loop, 300 x 200 case; halves there 0.0-1.3 %). The question is
+  then one of practical size: is the camera off by more than nominal intrinsics usually are (~1 %)?
+  The previous rule (shift vs 3 x per-observation noise: 0.3 % at 640 x 480) rejected the exact
+  demo camera at 0.48 %. Why the split: a short walk may not determine the focal at all; on the
+  150-frame lit kitchen the full fit (-0.3 / +0.5 %) passes the tolerance, but its halves disagree
+  (fx -1.2 % vs +1.5 %) and the 500-frame walk of the same camera asks for +1.1 / +2.0 %: an
+  undetermined focal means the BA's poses can absorb its error at no cost, and BA raised ATE there
+  (1.39 -> 1.43 cm). Failing either test keeps the VO poses (``camera_rejected``; ``camera.reason``
+  says which; the focal lengths the data prefer are in ``stats.json``). Every sequence's numbers
+  are in docs/notes/refine.md ("Session 4b").
 
 :func:`judge` compares, the stage acts: a refinement with loops that fails is redone without
 them; one without loops that fails leaves the VO poses in place. The verdict and the numbers go to
@@ -152,45 +170,148 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
     return res
 
 
-__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check"]
+__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check", "camera_decision"]
 
 
-def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000) -> dict:
+def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[float, float],
+                    f_fit: tuple[float, float], noise_px: float,
+                    halves: tuple[tuple[float, float], tuple[float, float]] | None = None) -> dict:
+    """The camera check's rule (see the module docstring) on given numbers: focals as (fx, fy).
+
+    Relative focal error per axis, ``e = |f_fit / f_given - 1|``; limit per axis ``max(tolerance,
+    sigmas x noise / half image size)``. Rejected (``ok`` False) when ``e`` exceeds the limit on an axis
+    (``reason`` "off"), or, given ``halves`` (the two halves' fits), when half their relative difference
+    exceeds it (``reason`` "undetermined"). A non-finite fit or noise cannot reject (``conclusive`` False).
+    """
+    fg = np.asarray(f_given, np.float64)
+    half = np.array([width, height], np.float64) / 2.0
+    err = np.abs(np.asarray(f_fit, np.float64) / fg - 1.0)
+    noise_floor = cfg.camera_check_sigmas * noise_px / half if np.isfinite(noise_px) else np.zeros(2)
+    lim = np.maximum(cfg.camera_check_tolerance, noise_floor)
+    out = {"focal_error_pct": [round(float(v), 4) for v in 100 * err],
+           "limit_pct": [round(float(v), 4) for v in 100 * lim],
+           "border_shift_px": float(np.max(err * half)), "limit_px": float(np.min(lim * half)),
+           "conclusive": bool(np.all(np.isfinite(err))), "reason": ""}
+    ok = True
+    if out["conclusive"] and np.any(err > lim):
+        ok, out["reason"] = False, "off"
+    if halves is not None:
+        fa, fb = (np.asarray(h, np.float64) for h in halves)
+        spread = np.abs(fa - fb) / (2.0 * fg)
+        out["halves_fx_fy"] = [[float(v) for v in fa], [float(v) for v in fb]]
+        out["halves_spread_pct"] = [round(float(v), 4) for v in 100 * spread]
+        if np.all(np.isfinite(spread)) and ok and np.any(spread > lim):
+            ok, out["reason"] = False, "undetermined"
+    out["ok"] = ok
+    return out
+
+
+def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000,
+                 split: bool | None = None) -> dict:
     """Self-calibration test of the camera model on a bundle-adjusted reconstruction (see the module docstring).
 
-    Frees fx, fy of camera 1 in a short BA on a copy of ``rec``; returns ``{"ok", "fx_fit", "fy_fit",
-    "border_shift_px", "noise_px", "limit_px"}``. ``noise_px`` is the robust (MAD) per-axis spread of
-    the real camera's reprojection residuals in ``rec``. Problems with more than ``max_observations``
-    observations (virtual depth ones included) use every k-th point for the trial.
+    Frees fx, fy of camera 1 in a short BA on a copy of ``rec`` (and, with ``cfg.camera_check_split`` and a
+    passing full fit, on copies holding the points first seen in each half of the keyframes); returns
+    :func:`camera_decision`'s dict plus ``fx_fit``, ``fy_fit``, ``noise_px`` (robust per-axis spread of the real
+    camera's reprojection residuals in ``rec``) and ``message``. Problems with more than ``max_observations``
+    observations (virtual depth ones included) use every k-th point for the trial (each half too).
     """
+    from .colmap import CAMERA_ID
+
+    cam = rec.camera(CAMERA_ID)
+    fx, fy = float(cam.params[0]), float(cam.params[1])
+    noise = _residual_noise_px(rec, num_keyframes)
+    fit = _self_calibrate(cfg, rec, None, max_observations)
+    res = camera_decision(cfg, cam.width, cam.height, (fx, fy), fit, noise)
+    res.update(fx_fit=float(fit[0]), fy_fit=float(fit[1]), noise_px=float(noise))
+    if (cfg.camera_check_split if split is None else split) and res["ok"]:
+        return camera_split_check(cfg, rec, num_keyframes, res, max_observations)
+    return _finish(res, fx, fy)
+
+
+def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict, max_observations: int = 30000) -> dict:
+    """The split-half part of :func:`camera_check` on ``rec`` (the refinement the safeguard would keep), given the
+    full fit's result ``full``. The stage runs it after the held-out judgement, so that a refinement bent by a
+    wrong loop (whose halves disagree for that reason) is first redone without the loop."""
+    from .colmap import CAMERA_ID
+
+    cam = rec.camera(CAMERA_ID)
+    fx, fy = float(cam.params[0]), float(cam.params[1])
+    res = dict(full)
+    K = num_keyframes
+    if res["ok"] and res["conclusive"] and K >= 2 * _MIN_HALF_KEYFRAMES:
+        halves = (_self_calibrate(cfg, rec, (1, K // 2), max_observations),
+                  _self_calibrate(cfg, rec, (K // 2 + 1, K), max_observations))
+        if all(h is not None for h in halves):
+            res.update(camera_decision(cfg, cam.width, cam.height, (fx, fy), (res["fx_fit"], res["fy_fit"]),
+                                       res["noise_px"], halves))
+    return _finish(res, fx, fy)
+
+
+def _finish(res: dict, fx: float, fy: float) -> dict:
+    fit = res["fx_fit"], res["fy_fit"]
+    e, lim = res["focal_error_pct"], res["limit_pct"]
+    msg = (f"the data prefer fx {fit[0]:.1f} fy {fit[1]:.1f} (given {fx:.1f} {fy:.1f}: {e[0]:.2f} / {e[1]:.2f} % off, "
+           f"limit {lim[0]:.2f} / {lim[1]:.2f} %)")
+    if "halves_spread_pct" in res:
+        hs = res["halves_spread_pct"]
+        msg += f", halves of the walk {hs[0]:.2f} / {hs[1]:.2f} % apart (half difference)"
+    if res["reason"] == "undetermined":
+        msg += ": the data do not determine the focal to the tolerance"
+    res["message"] = msg
+    log.info("camera check: %s -> %s", msg, "ok" if res["ok"] else f"rejected ({res['reason']})")
+    return res
+
+
+_MIN_HALF_KEYFRAMES = 8  # each half of the split test needs this many keyframes (else: the full fit decides)
+_MIN_HALF_OBSERVATIONS = 1000
+
+
+def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, max_observations: int):
+    """(fx, fy) after a short BA with the focal freed on a copy of ``rec``; ``keyframes`` (lo, hi): only the points
+    whose first real keyframe (image id) lies in [lo, hi], the pose of image lo fixed. None: too few observations."""
     import dataclasses
 
     import pycolmap
 
     from .colmap import CAMERA_ID, bundle_adjust
 
-    cam = rec.camera(CAMERA_ID)
-    fx, fy = float(cam.params[0]), float(cam.params[1])
-    noise = _residual_noise_px(rec, num_keyframes)
     trial = pycolmap.Reconstruction(rec)
+    const = None
+    if keyframes is not None:
+        lo, hi = keyframes
+        first = _first_real_image(trial)
+        keep_first = {pid: f for pid, f in first.items() if lo <= f <= hi}
+        for pid in list(trial.point3D_ids()):
+            if pid not in keep_first:
+                trial.delete_point3D(pid)
+        if not keep_first:
+            return None
+        const = {min(keep_first.values())}
     n_obs = int(trial.compute_num_observations())
+    if keyframes is not None and n_obs < _MIN_HALF_OBSERVATIONS:
+        return None
     if n_obs > max_observations:  # large problems: every k-th point is plenty to fix two focal lengths
         k = int(np.ceil(n_obs / max_observations))
         for n, pid in enumerate(sorted(trial.point3D_ids())):
             if n % k:
                 trial.delete_point3D(pid)
     c2 = dataclasses.replace(cfg, refine_intrinsics=True, ba_rounds=1, max_iterations=min(cfg.max_iterations, 6))
-    bundle_adjust(trial, c2)
+    bundle_adjust(trial, c2, constant_images=const)
     p = trial.camera(CAMERA_ID).params
-    fx2, fy2 = float(p[0]), float(p[1])
-    shift = max(abs(fx2 / fx - 1.0) * cam.width / 2.0, abs(fy2 / fy - 1.0) * cam.height / 2.0)
-    limit = cfg.camera_check_sigmas * noise
-    conclusive = bool(np.isfinite(shift) and np.isfinite(limit))  # no residuals / a failed trial: cannot reject
-    out = {"ok": bool(shift <= limit) if conclusive else True, "fx_fit": fx2, "fy_fit": fy2,
-           "border_shift_px": float(shift), "noise_px": float(noise), "limit_px": float(limit),
-           "conclusive": conclusive}
-    log.info("camera check: the data prefer fx %.1f fy %.1f (given %.1f %.1f): %.2f px at the border, limit %.2f px",
-             fx2, fy2, fx, fy, shift, limit)
+    return float(p[0]), float(p[1])
+
+
+def _first_real_image(rec) -> dict[int, int]:
+    """point id -> smallest image id among its observations by camera 1 (the keyframes; virtual depth images excluded)."""
+    from .colmap import CAMERA_ID
+
+    real = {iid for iid in rec.reg_image_ids() if rec.image(iid).camera_id == CAMERA_ID}
+    out = {}
+    for pid in rec.point3D_ids():
+        ids = [e.image_id for e in rec.point3D(pid).track.elements if e.image_id in real]
+        if ids:
+            out[pid] = min(ids)
     return out
 
 

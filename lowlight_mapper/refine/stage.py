@@ -51,7 +51,7 @@ from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 4  # 3: camera-model check in the safeguard (camera_rejected); 4: depth refinement (depth_graph: auto)
+STAGE_VERSION = 5  # 3: camera-model check in the safeguard (camera_rejected); 4: depth refinement (depth_graph: auto); 5: camera check with a 1 % focal tolerance + split-half test
 
 
 def _image_names(data: TrackData) -> list[str]:
@@ -584,17 +584,17 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
     held = model.held_out()
     cam = None
     if cfg.camera_check and not cfg.refine_intrinsics and rec.exists_camera(VIRTUAL_CAMERA_ID):
-        cam = camera_check(cfg, rec, data.num_keyframes)
+        cam = camera_check(cfg, rec, data.num_keyframes, split=False)  # the split half: on the kept refinement below
         if not cam["ok"]:  # BA on a camera model the data reject: not trusted over the VO (loops or not)
-            log.warning("safeguard: the camera model is off (the tracks prefer fx %.1f fy %.1f, given %.1f %.1f: "
-                        "%.1f px at the border > %.1f px); keeping the VO poses. Set camera.fx/fy or "
-                        "refine.refine_intrinsics to use the bundle adjustment", cam["fx_fit"], cam["fy_fit"],
-                        data.intrinsics.fx, data.intrinsics.fy, cam["border_shift_px"], cam["limit_px"])
+            log.warning("safeguard: the camera model is not confirmed (%s); keeping the VO poses. Set camera.fx/fy or "
+                        "refine.refine_intrinsics to use the bundle adjustment", cam["message"])
             return _keep_vo(model, kf_vo, ba, seg_links, {"decision": "camera_rejected", "camera": cam, "checks": []})
     verdict = judge(cfg, data.intrinsics, kf_vo, kf_poses, data.kf_segment, held, intr_refined=_camera_of(rec, data))
     guard = {"decision": "accepted", "checks": [verdict]}
     if cam is not None:
         guard["camera"] = cam
+    if verdict["ok"] and not _split_ok(cfg, rec, data, guard):
+        return _keep_vo(model, kf_vo, ba, seg_links, guard)
     if verdict["ok"]:
         log.info("safeguard: refinement accepted (held-out tracks %.3f -> %.3f px, largest step change %.3f m)",
                  verdict.get("holdout_vo_px", float("nan")), verdict.get("holdout_refined_px", float("nan")),
@@ -607,6 +607,8 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
         kf2 = keyframe_poses(rec2, data.num_keyframes, kf_vo)
         v2 = judge(cfg, data.intrinsics, kf_vo, kf2, data.kf_segment, held, intr_refined=_camera_of(rec2, data))
         guard["checks"].append(v2)
+        if v2["ok"] and not _split_ok(cfg, rec2, data, guard):
+            return _keep_vo(model, kf_vo, ba, seg_links, guard)
         if v2["ok"]:
             log.warning("safeguard: kept the bundle adjustment without the %d loop(s)", len(fresh))
             guard["decision"] = "loops_rejected"
@@ -616,6 +618,23 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
     log.warning("safeguard: keeping the VO poses (the model holds the VO poses and their triangulated tracks)")
     guard["decision"] = "vo_kept"
     return _keep_vo(model, kf_vo, ba, seg_links, guard)
+
+
+def _split_ok(cfg: RefineConfig, rec, data: TrackData, guard: dict) -> bool:
+    """The camera check's split-half test on the refinement about to be kept (``guard['camera']`` updated; a
+    failure sets the decision ``camera_rejected``)."""
+    cam = guard.get("camera")
+    if cam is None or not cfg.camera_check_split:
+        return True
+    from .safeguard import camera_split_check
+
+    guard["camera"] = cam = camera_split_check(cfg, rec, data.num_keyframes, cam)
+    if cam["ok"]:
+        return True
+    log.warning("safeguard: the camera model is not confirmed (%s); keeping the VO poses. Set camera.fx/fy or "
+                "refine.refine_intrinsics to use the bundle adjustment", cam["message"])
+    guard["decision"] = "camera_rejected"
+    return False
 
 
 def _keep_vo(model: _Model, kf_vo, ba: dict, seg_links, guard: dict):
