@@ -3,7 +3,7 @@
 Methods (``EnhanceConfig.method``):
 
 ``uvle`` / ``uvle-fast``
-    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 8). With the default
+    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 16). With the default
     ``update: illumination`` the ``iterations`` updates run on the frame at that resolution and the
     resulting gain is upsampled bilinearly onto the full-resolution frame (Retinex: the frame is
     divided by a smooth illumination); with ``update: bounded``/``log`` the maps are upsampled and
@@ -352,6 +352,9 @@ def _apply_cpu(grey: np.ndarray, maps_small: np.ndarray, n: int, update: str, ma
     return y
 
 
+ZERO_DCE_PP_SCALE = 8
+
+
 class PeerEnhancer(Enhancer):
     """Zero-DCE / Zero-DCE++ (grey fed as three equal channels; the output's channel mean is used)."""
 
@@ -362,8 +365,9 @@ class PeerEnhancer(Enhancer):
         set_threads_from_env()
         _flush_denormals()
         self.dev = _torch_device(cfg.device)
-        # Zero-DCE++ estimates its map at 1/downscale like our fast path (authors' default 12)
-        scale = max(1, cfg.downscale) if cfg.method == "zero-dce-pp" else 1
+        # Zero-DCE++ estimates its map on a downscaled frame: 1/8 (authors' default 12; what every bench
+        # here measured it at, independent of UVLE-Net's ``downscale``)
+        scale = ZERO_DCE_PP_SCALE if cfg.method == "zero-dce-pp" else 1
         self.net = load_peer(cfg.method, cfg.weights, scale_factor=scale).to(self.dev)
 
     def _enhance_grey(self, greys, colors):

@@ -18,7 +18,9 @@ class EnhanceConfig:
     # | msrcr | lime | clahe | gamma | auto-gamma | none | zero-dce | zero-dce-pp (published weights)
     method: str = "uvle"
     iterations: int = 5  # UVLE-Net: number n of reflectance maps applied (0..8)
-    downscale: int = 8  # uvle-fast: estimate the maps at 1/downscale and upsample them
+    # uvle-fast: estimate the maps at 1/downscale and upsample them. 16 (session 4; was 8): the same
+    # feature metrics at 1/2.7 of the cost (docs/notes/enhance.md); 1 = full resolution
+    downscale: int = 16
     weights: Optional[str] = None  # UVLE-Net weights file; null = the shipped weights
     # Eq. 2 reading: illumination (bounded curve on the frame at 1/downscale, applied as a smooth gain;
     # default, see enhance/uvle.py) | bounded (per pixel: I + R I (1 - I), the paper-literal reading) | log
