@@ -116,3 +116,34 @@ def test_config_validation():
     with pytest.raises(ValueError):
         TrackConfig(lk_window=20).validate()
     assert TrackConfig(frontend="klt-lowq").effective_quality == pytest.approx(0.001)
+
+
+def test_detection_mask_is_the_cv2_circle_mask():
+    import cv2
+
+    fe = KLTFrontEnd(TrackConfig())
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 37, 250):  # points inside, on and beyond the image border (negative too)
+        uv = (rng.random((n, 2)) * [660, 500] - 10).astype(np.float32)
+        ref = np.zeros((480, 640), np.uint8)
+        b = fe.cfg.border_px
+        ref[b:480 - b, b:640 - b] = 255
+        for x, y in uv:
+            cv2.circle(ref, (int(x), int(y)), fe.cfg.min_distance, 0, -1)
+        assert np.array_equal(fe.detection_mask((480, 640), uv), ref)
+
+
+def test_deferred_detection_gives_the_same_corners_and_ids():
+    base = _texture(seed=3)
+    frames = [_shift(base, 2.5 * i, 0.5 * i) for i in range(6)]
+    a, b = KLTFrontEnd(TrackConfig()), KLTFrontEnd(TrackConfig())
+    for g in frames:
+        ta = a.track(g)
+        tb = b.track(g, defer_detection=True)
+        assert tb.n_detected == 0 and len(tb) == ta.n_tracked  # only the tracked ones until complete()
+        k = min(3, ta.n_tracked)
+        b.drop(tb.ids[:k])  # a back end may drop tracked ids before the new corners arrive
+        a.drop(ta.ids[:k])
+        n_new = b.complete()
+        assert n_new == ta.n_detected
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.uv, b.uv)

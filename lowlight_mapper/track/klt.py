@@ -159,27 +159,58 @@ class KLTFrontEnd:
         h, w = shape
         return (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] < w - 1 - b) & (uv[:, 1] < h - 1 - b)
 
-    def detect(self, grey: np.ndarray, live_uv: np.ndarray, need: int) -> np.ndarray:
-        """New corners (M, 2) float32, at most ``need``, away from ``live_uv``, spread uniformly."""
+    def _disc(self) -> np.ndarray:
+        """(dy, dx) offsets of the filled circle ``cv2.circle(radius=min_distance, thickness=-1)`` draws
+        around an integer centre (drawn once by OpenCV itself, so stamping it is pixel-identical)."""
+        disc = getattr(self, "_disc_offsets", None)
+        if disc is None:
+            import cv2
+
+            r = int(self.cfg.min_distance)
+            canvas = np.zeros((2 * r + 3, 2 * r + 3), np.uint8)
+            cv2.circle(canvas, (r + 1, r + 1), r, 255, -1)
+            dy, dx = np.nonzero(canvas)
+            disc = self._disc_offsets = (dy - (r + 1), dx - (r + 1))
+        return disc
+
+    def detection_mask(self, shape: tuple[int, int], live_uv: np.ndarray) -> np.ndarray:
+        """255 where a new corner may go: inside the border, at least ``min_distance`` from live tracks."""
+        h, w = shape
+        b = self.cfg.border_px
+        mask = np.zeros((h, w), np.uint8)
+        mask[b:h - b, b:w - b] = 255
+        if len(live_uv):
+            dy, dx = self._disc()
+            c = np.asarray(live_uv, np.float64).astype(np.int64)  # int(x): towards zero, as cv2.circle's caller did
+            ys = (c[:, 1:2] + dy[None, :]).ravel()
+            xs = (c[:, 0:1] + dx[None, :]).ravel()
+            ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+            mask[ys[ok], xs[ok]] = 0
+        return mask
+
+    def _candidates(self, grey: np.ndarray, mask: np.ndarray, need: int):
         import cv2
 
         cfg = self.cfg
-        if need <= 0:
-            return np.zeros((0, 2), np.float32)
-        h, w = grey.shape
-        mask = np.zeros((h, w), np.uint8)
-        b = cfg.border_px
-        mask[b:h - b, b:w - b] = 255
-        for x, y in live_uv:
-            cv2.circle(mask, (int(x), int(y)), cfg.min_distance, 0, -1)
-        cand = cv2.goodFeaturesToTrack(grey, maxCorners=max(3 * need, 2 * cfg.grid_cols * cfg.grid_rows),
+        return cv2.goodFeaturesToTrack(grey, maxCorners=max(3 * need, 2 * cfg.grid_cols * cfg.grid_rows),
                                        qualityLevel=self.quality, minDistance=cfg.min_distance, mask=mask,
                                        blockSize=3, useHarrisDetector=False)
+
+    def _select(self, cand, shape: tuple[int, int], live_uv: np.ndarray, need: int) -> np.ndarray:
+        cfg = self.cfg
         if cand is None:
             return np.zeros((0, 2), np.float32)
         cand = cand.reshape(-1, 2)
+        h, w = shape
         sel = uniform_select(cand, live_uv, need, w, h, cfg.grid_cols, cfg.grid_rows, cfg.max_corners)
         return cand[sel].astype(np.float32)
+
+    def detect(self, grey: np.ndarray, live_uv: np.ndarray, need: int) -> np.ndarray:
+        """New corners (M, 2) float32, at most ``need``, away from ``live_uv``, spread uniformly."""
+        if need <= 0:
+            return np.zeros((0, 2), np.float32)
+        mask = self.detection_mask(grey.shape, live_uv)
+        return self._select(self._candidates(grey, mask, need), grey.shape, live_uv, need)
 
     # ---- per frame ---------------------------------------------------------------------------
     def track(self, grey: np.ndarray, defer_detection: bool = False) -> Tracks:
@@ -214,7 +245,11 @@ class KLTFrontEnd:
                 from concurrent.futures import ThreadPoolExecutor
 
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="klt-detect")
-            self._pending = self._pool.submit(self.detect, grey, self.uv.copy(), need)
+            # only the one OpenCV call goes to the worker (it holds the GIL for microseconds): mask
+            # and selection stay here, so the worker never queues for the GIL behind Python work
+            live = self.uv.copy()
+            fut = self._pool.submit(self._candidates, grey, self.detection_mask(grey.shape, live), need)
+            self._pending = (fut, grey.shape, live, need)
             return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, 0)
         new = self.detect(grey, self.uv, need)
         self._append(new)
@@ -227,10 +262,11 @@ class KLTFrontEnd:
 
     def complete(self) -> int:
         """Finish a deferred detection (see :meth:`track`): append its corners; returns how many."""
-        fut, self._pending = self._pending, None
-        if fut is None:
+        pending, self._pending = self._pending, None
+        if pending is None:
             return 0
-        new = fut.result()
+        fut, shape, live, need = pending
+        new = self._select(fut.result(), shape, live, need)
         self._append(new)
         return len(new)
 
