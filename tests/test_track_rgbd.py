@@ -54,6 +54,15 @@ def test_recovers_known_poses(scene):
     assert 2 <= len(tr.keyframes) < N // 2
 
 
+@pytest.mark.parametrize("frontend,bound_m", [("klt-lowq", 0.006), ("orb", 0.04)])
+def test_other_front_ends_track_the_room(scene, frontend, bound_m):
+    intr, frames = scene
+    tr, res = _run(intr, frames, TrackConfig(frontend=frontend))
+    assert all(r.status == "tracked" for r in res[1:])
+    err = _errors(res, frames)
+    assert max(e[0] for e in err.values()) < bound_m  # ORB (a peer): measured 2.4 cm on this room
+
+
 def test_black_colour_frame_is_carried_by_depth(scene):
     intr, frames = scene
     greys = [f.grey_u8 for f in frames]

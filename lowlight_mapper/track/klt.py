@@ -315,7 +315,9 @@ class ORBFrontEnd(KLTFrontEnd):
         super().set_tracks(ids, uv)
         self.desc = None
 
-    def track(self, grey: np.ndarray) -> Tracks:
+    def track(self, grey: np.ndarray, defer_detection: bool = False) -> Tracks:
+        """Detect, describe and match in one pass (``defer_detection`` is accepted and ignored: the
+        matching needs this frame's keypoints)."""
         import cv2
 
         cfg = self.cfg
