@@ -96,3 +96,16 @@ def test_config_rejects_bad_gain_and_reading():
     with pytest.raises(ConfigError):
         get_enhancer(EnhanceConfig(update="gamma"))
     assert EnhanceConfig().update == "illumination" and EnhanceConfig().max_gain == 3.0
+
+
+def test_auto_downscale_keeps_the_maps_in_the_training_regime():
+    from lowlight_mapper.enhance.api import auto_downscale
+    from lowlight_mapper.enhance.config import EnhanceConfig
+
+    assert EnhanceConfig().downscale == 0  # auto by default
+    assert [auto_downscale(h) for h in (60, 120, 240, 480, 720, 1080)] == [2, 4, 8, 16, 16, 16]
+    for h in range(30, 2000, 7):
+        f = auto_downscale(h)
+        assert h // f >= 30 and (f == 16 or h // (2 * f) < 30)
+    with pytest.raises(ValueError):
+        EnhanceConfig(downscale=-1).validate()

@@ -16,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--method", choices=METHODS, default=None,
                    help="enhancer (default: the recipe's enhance.method, uvle = UVLE-Net fast path)")
     p.add_argument("--iterations", type=int, default=None, help="UVLE-Net iterations n (0..8, default 5)")
-    p.add_argument("--downscale", type=int, default=None, help="UVLE-Net map resolution 1/N (default 16; 1 = full)")
+    p.add_argument("--downscale", type=int, default=None, help="UVLE-Net map resolution 1/N (default 0 = auto: 16 for 480-row frames, 8 for 240; 1 = full)")
     p.add_argument("--weights", default=None, help="UVLE-Net (or Zero-DCE) weights file; default: shipped weights")
     p.add_argument("--temporal-smoothing", type=float, default=None, help="0..1 smoothing of the maps over frames")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)

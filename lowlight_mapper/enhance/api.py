@@ -3,7 +3,8 @@
 Methods (``EnhanceConfig.method``):
 
 ``uvle`` / ``uvle-fast``
-    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 16). With the default
+    UVLE-Net with the reflectance maps estimated at ``1/downscale`` (default 0 = auto: 1/16 for
+    480-row frames, 1/8 for 240; :func:`auto_downscale`). With the default
     ``update: illumination`` the ``iterations`` updates run on the frame at that resolution and the
     resulting gain is upsampled bilinearly onto the full-resolution frame (Retinex: the frame is
     divided by a smooth illumination); with ``update: bounded``/``log`` the maps are upsampled and
@@ -191,6 +192,21 @@ def _stack(greys: list[np.ndarray], dev):
     return torch.from_numpy(np.stack(greys)[:, None]).to(dev)
 
 
+AUTO_MAP_ROWS = 30  # ``downscale: 0``: the maps keep at least this many rows (training: 32-64 px maps)
+AUTO_MAX_DOWNSCALE = 16
+
+
+def auto_downscale(height: int) -> int:
+    """The fast path's factor for frames of ``height`` rows: the largest power of two that leaves the
+    maps at least :data:`AUTO_MAP_ROWS` rows, at most :data:`AUTO_MAX_DOWNSCALE` (480 rows: 16 = 40x30
+    maps for VGA; 240 rows: 8; 120: 4). The network was trained with maps of 32-64 px (crops of
+    128-256 px at 1/4 and 1/8), so smaller maps leave its training regime."""
+    f = 1
+    while f * 2 <= AUTO_MAX_DOWNSCALE and height // (f * 2) >= AUTO_MAP_ROWS:
+        f *= 2
+    return f
+
+
 class UVLEEnhancer(Enhancer):
     """UVLE-Net; ``downscale`` > 1 = fast path. Temporal smoothing = EMA of the (low-res) maps."""
 
@@ -219,14 +235,19 @@ class UVLEEnhancer(Enhancer):
     def reset(self) -> None:
         self._prev = None
 
+    def factor(self, height: int) -> int:
+        """The downscale factor for frames of ``height`` rows (``downscale: 0`` = :func:`auto_downscale`)."""
+        return auto_downscale(height) if self.downscale == 0 else self.downscale
+
     def small_frame(self, x):
-        """``(B, 1, h, w)``: the frame at the maps' resolution (area-downscaled by ``downscale``)."""
+        """``(B, 1, h, w)``: the frame at the maps' resolution (area-downscaled by :meth:`factor`)."""
         import torch.nn.functional as F
 
-        if self.downscale <= 1:
-            return x
         h, w = x.shape[-2:]
-        hs, ws = max(1, round(h / self.downscale)), max(1, round(w / self.downscale))
+        f = self.factor(h)
+        if f <= 1:
+            return x
+        hs, ws = max(1, round(h / f)), max(1, round(w / f))
         return F.interpolate(x, size=(hs, ws), mode="area")
 
     def maps_lowres(self, x, small=None):

@@ -18,9 +18,10 @@ class EnhanceConfig:
     # | msrcr | lime | clahe | gamma | auto-gamma | none | zero-dce | zero-dce-pp (published weights)
     method: str = "uvle"
     iterations: int = 5  # UVLE-Net: number n of reflectance maps applied (0..8)
-    # uvle-fast: estimate the maps at 1/downscale and upsample them. 16 (session 4; was 8): the same
-    # feature metrics at 1/2.7 of the cost (docs/notes/enhance.md); 1 = full resolution
-    downscale: int = 16
+    # uvle-fast: estimate the maps at 1/downscale and upsample them; 1 = full resolution. 0 = auto (session 4;
+    # was 8): the largest power of two <= 16 that leaves the maps >= 30 rows: 16 for 480-row frames (the same
+    # feature metrics as 8 at 1/2.7 of the cost, docs/notes/enhance.md), 8 for 240 rows
+    downscale: int = 0
     weights: Optional[str] = None  # UVLE-Net weights file; null = the shipped weights
     # Eq. 2 reading: illumination (bounded curve on the frame at 1/downscale, applied as a smooth gain;
     # default, see enhance/uvle.py) | bounded (per pixel: I + R I (1 - I), the paper-literal reading) | log
@@ -53,7 +54,7 @@ class EnhanceConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0 <= self.iterations <= 8:
             raise ValueError(f"iterations must be in 0..8, got {self.iterations}")
-        if self.downscale < 1:
-            raise ValueError(f"downscale must be >= 1, got {self.downscale}")
+        if self.downscale < 0:
+            raise ValueError(f"downscale must be >= 1, or 0 (auto), got {self.downscale}")
         if not 0.0 <= self.temporal_smoothing < 1.0:
             raise ValueError(f"temporal_smoothing must be in [0, 1), got {self.temporal_smoothing}")
