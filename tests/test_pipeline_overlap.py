@@ -234,7 +234,8 @@ def test_overlap_same_outputs_keys_and_honest_timing(tmp_path, recording, calls)
     rt = ov["realtime"]
     assert rt["measured"] == "span" and rt["overlapped"] == [["10_enhance", "20_track"]]
     assert rt["seconds"] < rt["stage_seconds_sum"]
-    assert rt["seconds"] == pytest.approx(st["40_fuse"]["span_s"][1] - e0, abs=2e-3)
+    # spans and the figure are stored rounded to 1 ms: allow the roundings (2 ms failed once on a loaded machine)
+    assert rt["seconds"] == pytest.approx(st["40_fuse"]["span_s"][1] - e0, abs=5e-3)
     assert seq["realtime"]["overlapped"] == [] and seq["realtime"]["seconds"] <= seq["realtime"]["stage_seconds_sum"] + 0.1
     _no_leftovers(tmp_path / "ov")
     # rerun: all cached; a run dir made with overlap resumes without it and the other way round
