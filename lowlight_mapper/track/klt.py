@@ -82,6 +82,22 @@ def uniform_select(cand: np.ndarray, live_uv: np.ndarray, need: int, width: int,
     return np.asarray(chosen, np.int64)
 
 
+_POOL = None
+_POOL_PID = None
+
+
+def _detect_pool():
+    """One worker thread per process for deferred detections (trackers come and go; the thread stays)."""
+    global _POOL, _POOL_PID
+    import os
+
+    if _POOL is None or _POOL_PID != os.getpid():  # a forked child has none of the parent's threads
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL, _POOL_PID = ThreadPoolExecutor(max_workers=1, thread_name_prefix="klt-detect"), os.getpid()
+    return _POOL
+
+
 class KLTFrontEnd:
     """Shi-Tomasi corners tracked by pyramidal LK with a forward-backward check."""
 
@@ -95,8 +111,7 @@ class KLTFrontEnd:
         self.prev_pyr = None
         self.prev_grey = None
         self.lk_criteria = None
-        self._pending = None  # (future of detect(), n_tracked) while a deferred detection runs
-        self._pool = None
+        self._pending = None  # (future of the detection, shape, live corners, need) while it runs
 
     def reset(self) -> None:
         self.complete()
@@ -241,14 +256,10 @@ class KLTFrontEnd:
         self.prev_pyr = pyr
         self.prev_grey = grey
         if defer_detection and need > 0:
-            if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-
-                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="klt-detect")
             # only the one OpenCV call goes to the worker (it holds the GIL for microseconds): mask
             # and selection stay here, so the worker never queues for the GIL behind Python work
             live = self.uv.copy()
-            fut = self._pool.submit(self._candidates, grey, self.detection_mask(grey.shape, live), need)
+            fut = _detect_pool().submit(self._candidates, grey, self.detection_mask(grey.shape, live), need)
             self._pending = (fut, grey.shape, live, need)
             return Tracks(self.ids.copy(), self.uv.copy(), n_tracked, 0)
         new = self.detect(grey, self.uv, need)
