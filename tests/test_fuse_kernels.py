@@ -164,7 +164,11 @@ def test_duplicate_checks_and_clean_mesh_with_duplicates():
 
 
 def test_derived_color_kernel_equals_framestore():
-    from lowlight_mapper.io.framestore import derived_color
+    from lowlight_mapper.io import kernels as io_kernels
+    from lowlight_mapper.io.framestore import derived_color as framestore_derived_color
+
+    def derived_color(rgb, grey, enh):  # the OpenCV version
+        return framestore_derived_color(rgb, grey, enh, compiled=False)
 
     rng = np.random.default_rng(3)
     for _ in range(4):
@@ -173,7 +177,7 @@ def test_derived_color_kernel_equals_framestore():
         enh = rng.integers(0, 256, (61, 83), dtype=np.uint8)
         grey[:5], enh[:5] = 0, 1  # gain 1.5: odd values give exact halves (rounded to even)
         grey[5:10], enh[5:10] = 0, 255  # the largest gains saturate
-        assert np.array_equal(kn.derived_color(rgb, grey, enh), derived_color(rgb, grey, enh))
+        assert np.array_equal(io_kernels.derived_color(rgb, grey, enh), derived_color(rgb, grey, enh))
 
 
 def test_redkitchen_numba_volume_equals_open3d(shared_data):

@@ -344,30 +344,6 @@ def triangle_pieces(F, n_vertices):
     return lab, sizes
 
 
-@njit(**_OPTS)
-def derived_color(rgb, grey, enhanced):
-    """:func:`~lowlight_mapper.io.framestore.derived_color` in one pass: RGB x ``(E + 2) / (G + 2)``
-    (float32), rounded half to even and saturated to uint8, as OpenCV's ``divide`` + ``multiply``."""
-    H = rgb.shape[0]
-    W = rgb.shape[1]
-    out = np.empty((H, W, 3), np.uint8)
-    two = np.float32(2.0)
-    top = np.float32(255.0)
-    # adding and taking away 1.5 * 2^23 rounds a float32 in [0, 2^22) half to even (as cvRound); here
-    # 0 <= value <= 255 * 128.5
-    magic = np.float32(12582912.0)
-    for i in range(H):
-        for j in range(W):
-            gain = (np.float32(enhanced[i, j]) + two) / (np.float32(grey[i, j]) + two)
-            for c in range(3):
-                v = np.float32(rgb[i, j, c]) * gain
-                v = (v + magic) - magic
-                if v > top:
-                    v = top
-                out[i, j, c] = np.uint8(v)
-    return out
-
-
 def warm() -> None:
     """Load (or compile, the first time) every kernel for the argument types fusion uses, so that the
     first frame does not pay for it (~0.3 s from numba's cache: the pipeline can call this in a
@@ -380,7 +356,6 @@ def warm() -> None:
     lim = np.zeros(1, np.uint16)
     lim.setflags(write=False)  # as the cached threshold tables
     filter_depth_u16_into(d16, 1, 2, lim, True, np.empty_like(d16))
-    derived_color(rgb, grey, grey)
     triangle_pieces(np.zeros((1, 3), np.int64), 1)
     keys = np.zeros((1, 3), np.int32)
     bufs = np.zeros(0, np.int32)

@@ -22,9 +22,10 @@ F-score on a noisy depth camera (fewer observations average the noise and pass
 
 Speed: only the selected frames are decoded (depth as the file's uint16, colour only when the
 mesh is coloured), in a background thread that also filters the depth and derives the colour,
-while the previous frame is integrated. On the CPU the integration, block allocation, depth filter,
-enhanced colour and mesh pieces are numba kernels (``fuse/kernels.py``, ``fuse.kernels``) that give
-Open3D's / OpenCV's results bit for bit with about half the CPU; the integration runs in
+while the previous frame is integrated. On the CPU the integration, block allocation, depth filter
+and mesh pieces are numba kernels (``fuse/kernels.py``, ``fuse.kernels``; the enhanced colour is
+``io/kernels.py``'s) that give Open3D's / OpenCV's results bit for bit with about half the CPU; the
+integration runs in
 ``fuse.threads`` threads (default one per core).
 """
 
@@ -77,27 +78,9 @@ def select_frames(cfg: FuseConfig, indices: np.ndarray, poses: np.ndarray) -> np
     return np.asarray(keep, np.int64)
 
 
-def _enhanced_color(frames, frame) -> np.ndarray | None:
-    """``frames.color(...)``; for a derived-colour store by the compiled one-pass kernel (the same bytes,
-    ~2x less CPU than OpenCV's three passes: :func:`.kernels.derived_color`)."""
-    raw, grey = frame.color_u8, frame.grey_u8
-    meta = getattr(frames, "meta", None) or {}
-    if (getattr(frames, "color_mode", None) == "derived" and meta.get("version") == 2 and raw is not None
-            and raw.ndim == 3 and grey is not None and grey.shape == raw.shape[:2]):
-        enh = frames.grey(frame.index)
-        if enh.shape == grey.shape:
-            try:
-                from .kernels import derived_color
-            except ImportError:
-                pass
-            else:
-                return derived_color(np.ascontiguousarray(raw), np.ascontiguousarray(grey), np.ascontiguousarray(enh))
-    return frames.color(frame.index, raw, grey)
-
-
 def _pick_color(cfg: FuseConfig, frame, frames) -> tuple[np.ndarray | None, str]:
     if cfg.color_source in ("auto", "enhanced") and frames is not None:
-        c = _enhanced_color(frames, frame) if frame.index in frames else None
+        c = frames.color(frame.index, frame.color_u8, frame.grey_u8) if frame.index in frames else None
         if c is not None:
             return c, "enhanced"
         if cfg.color_source == "enhanced" and frame.index in frames:

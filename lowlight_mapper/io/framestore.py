@@ -50,13 +50,24 @@ VERSION = 2
 COLOR_MODES = ("stored", "derived", "none")
 
 
-def derived_color(raw_color_u8: np.ndarray, raw_grey_u8: np.ndarray, enhanced_grey_u8: np.ndarray) -> np.ndarray:
+def derived_color(raw_color_u8: np.ndarray, raw_grey_u8: np.ndarray, enhanced_grey_u8: np.ndarray,
+                  compiled: bool = True) -> np.ndarray:
     """Enhanced colour from the recording's colour: RGB x ``(E + 2) / (G + 2)``, rounded, saturated.
 
     Args:
         raw_color_u8: ``(H, W, 3)`` uint8 RGB of the recording. raw_grey_u8: ``(H, W)`` uint8 its grey
         (BT.601). enhanced_grey_u8: ``(H, W)`` uint8 the enhanced grey.
+        compiled: one pass of the numba kernel (:func:`.kernels.derived_color`, the same bytes, ~2x
+            less CPU); False (or without numba): OpenCV's divide + multiply.
     """
+    if compiled:
+        try:
+            from .kernels import derived_color as kernel
+        except ImportError:  # numba is a dependency; OpenCV still works without it
+            pass
+        else:
+            return kernel(np.ascontiguousarray(raw_color_u8), np.ascontiguousarray(raw_grey_u8),
+                          np.ascontiguousarray(enhanced_grey_u8))
     import cv2
 
     e = enhanced_grey_u8.astype(np.float32)

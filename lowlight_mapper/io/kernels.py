@@ -1,5 +1,8 @@
 """Compiled reader kernels (numba; imported lazily by the readers that use them).
 
+:func:`derived_color` is :func:`lowlight_mapper.io.framestore.derived_color` (a FrameStore's enhanced
+colour) in one pass, the same bytes as OpenCV's ``divide`` + ``multiply`` with ~2x less CPU.
+
 :func:`register_depth_into` is :func:`lowlight_mapper.io.sevenscenes.register_depth`'s forward
 splat in one pass over the depth image: the same float32 operations in the same order (no fused
 multiply-add, no fast-math), the same round-half-to-even pixel, the nearest surface kept where
@@ -56,8 +59,34 @@ def register_depth_into(depth, ifx, ify, dcx, dcy, R, t, identity, fx, fy, cx, c
     return out
 
 
+@njit(nogil=True, cache=True, fastmath=False, boundscheck=False, error_model="numpy")
+def derived_color(rgb, grey, enhanced):
+    """:func:`~lowlight_mapper.io.framestore.derived_color` in one pass: RGB x ``(E + 2) / (G + 2)``
+    (float32), rounded half to even and saturated to uint8, as OpenCV's ``divide`` + ``multiply``."""
+    H = rgb.shape[0]
+    W = rgb.shape[1]
+    out = np.empty((H, W, 3), np.uint8)
+    two = np.float32(2.0)
+    top = np.float32(255.0)
+    # adding and taking away 1.5 * 2^23 rounds a float32 in [0, 2^22) half to even (as cvRound); here
+    # 0 <= value <= 255 * 128.5
+    magic = np.float32(12582912.0)
+    for i in range(H):
+        for j in range(W):
+            gain = (np.float32(enhanced[i, j]) + two) / (np.float32(grey[i, j]) + two)
+            for c in range(3):
+                v = np.float32(rgb[i, j, c]) * gain
+                v = (v + magic) - magic
+                if v > top:
+                    v = top
+                out[i, j, c] = np.uint8(v)
+    return out
+
+
 def warm() -> None:
     """Load (or compile, the first time) the kernel for the argument types the readers use."""
     f = np.float32
     register_depth_into(np.zeros((2, 2), np.float32), f(1), f(1), f(0), f(0), np.eye(3, dtype=np.float32),
                         np.zeros(3, np.float32), True, f(1), f(1), f(0), f(0), np.zeros((2, 2), np.float32))
+    grey = np.zeros((2, 2), np.uint8)
+    derived_color(np.zeros((2, 2, 3), np.uint8), grey, grey)
