@@ -281,3 +281,23 @@ def test_incremental_mapping_merges_segments(tmp_path):
     assert res["segments_merged"] == 1
     ref_ate, scale = _ate(Trajectory.read_tum(out / "trajectory.tum"), syn.groundtruth)
     assert ref_ate < 0.04 and abs(scale - 1) < 0.02
+
+
+def test_loop_features_described_ahead_change_nothing(tmp_path, monkeypatch, caplog):
+    """The worker thread that describes keyframes ahead of loop detection gives the same model, byte for byte."""
+    import logging
+    import os
+
+    syn = make_synthetic_track(n_frames=180, mode="rgbd", seed=1)
+    track = syn.write(tmp_path / "track", tmp_path / "frames")
+    with caplog.at_level(logging.DEBUG, logger="lowlight_mapper.refine.loops"):
+        res_a = refine_stage(RefineConfig(), None, FrameStore(tmp_path / "frames"), track, tmp_path / "ahead")
+    ahead = [r.getMessage() for r in caplog.records if "came from the worker thread" in r.getMessage()]
+    assert ahead, "the prefetch did not run"
+    used = int(ahead[0].split()[2])
+    assert used >= 5
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)  # one core: no worker, every keyframe described in turn
+    res_b = refine_stage(RefineConfig(), None, FrameStore(tmp_path / "frames"), track, tmp_path / "inline")
+    assert res_a["loops_found"] == res_b["loops_found"] and res_a["loops_found"] >= 3
+    for f in ("trajectory.tum", "loops.txt", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply"):
+        assert (tmp_path / "ahead" / f).read_bytes() == (tmp_path / "inline" / f).read_bytes(), f

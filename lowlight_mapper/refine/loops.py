@@ -206,6 +206,79 @@ def predicted_overlap(intr: Intrinsics, kf_world_from_cam: np.ndarray, b: int, c
     return inside.mean(1)
 
 
+class _Prefetch:
+    """Describes keyframes (:func:`_features`) in a worker thread, in the order :func:`detect_loops` will ask.
+
+    The order is a guess (a query keyframe, then its candidates by predicted overlap; a keyframe skipped after an
+    accepted loop is described for nothing); :meth:`take` hands over a finished or running description, or, for
+    one the worker has not started, cancels it so that the caller describes it at once. The features are the same
+    either way (a pure function of the image). Only for loaders marked ``thread_safe`` (the FrameStore's) and
+    with more than one core.
+    """
+
+    def __init__(self, load_grey, n_features: int, cache: dict, kf_frames: np.ndarray, plan: list, geometric: bool,
+                 n_candidates: int):
+        import os
+
+        self.futures: dict = {}
+        self.pool = None
+        self.keep = None
+        self.used = self.planned = 0
+        if not getattr(load_grey, "thread_safe", False) or (os.cpu_count() or 1) < 2 or len(plan) < 2:
+            return
+        order: list[int] = []
+        seen: set[int] = set()
+
+        def want(k: int) -> None:
+            if k not in seen and int(kf_frames[k]) not in cache:
+                seen.add(k)
+                order.append(k)
+
+        for b, cand, same, keep, score in plan:
+            want(b)
+            if not geometric or np.any(~same & keep):  # appearance candidates: all of them are described
+                for a in range(max(0, b - 3), b):
+                    want(a)
+                for i in np.nonzero(keep)[0]:
+                    want(int(cand[i]))
+            else:
+                idx = np.nonzero(keep)[0]
+                for i in idx[np.argsort(-score[idx], kind="stable")][:n_candidates]:
+                    want(int(cand[i]))
+        if len(order) < 2:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        read, sample, self.keep = getattr(load_grey, "parts", (load_grey, lambda f, g: None, lambda sampled: None))
+        read(int(kf_frames[order[0]]))  # opens the store's index and memory map here, before the worker reads it
+
+        def describe(f: int):
+            g = read(f)
+            return None if g is None else _features(g, n_features), sample(f, g)
+
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-features")
+        self.futures = {k: self.pool.submit(describe, int(kf_frames[k])) for k in order}
+        self.planned = len(order)
+
+    def take(self, k: int) -> tuple[bool, _KfFeatures | None]:
+        """``(True, features)`` of keyframe ``k`` when the worker has (or is) describing it, else ``(False, None)``."""
+        fut = self.futures.pop(k, None)
+        if fut is None or fut.cancel():
+            return False, None
+        feats, sampled = fut.result()
+        self.keep(sampled)  # what load_grey would have recorded, had this thread read the keyframe
+        self.used += 1
+        return True, feats
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+            log.debug("loop closure: %d of %d keyframe descriptions came from the worker thread", self.used,
+                      self.planned)
+        self.futures = {}
+
+
 def detect_loops(
     intr: Intrinsics,
     kf_frames: np.ndarray,
@@ -236,14 +309,36 @@ def detect_loops(
     if n_pairs == 0:
         log.info("loop closure: no candidate revisits among %d keyframes", K)
         return []
+    # the query keyframes and what each keeps (the current poses' predicted overlap decides same-segment
+    # candidates); planned up front so that a worker thread can describe the keyframes the loop below will ask
+    # for while this thread matches and verifies (ORB releases the GIL)
+    plan: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    for b in range(K):
+        cand = cand_of[b]
+        if len(cand) == 0 or b % cfg.loop_query_stride:
+            continue
+        same = kf_segment[cand] == kf_segment[b]
+        score = np.zeros(len(cand))
+        keep = np.ones(len(cand), bool)
+        if geometric and np.any(same):
+            # same segment: the overlap the current poses predict decides (appearance is checked below)
+            ov = predicted_overlap(intr, kf_world_from_cam, b, cand[same], depth_at.points_xyz, depth_at.points_kf)
+            keep[same] = ov >= cfg.loop_min_overlap
+            score[same] = 2.0 + ov
+        if np.any(keep):
+            plan.append((b, cand, same, keep, score))
     feats: dict[int, _KfFeatures | None] = {}
+    ahead = _Prefetch(load_grey, cfg.loop_features, cache, kf_frames, plan, geometric, cfg.loop_candidates)
 
     def feat(k: int) -> _KfFeatures | None:  # loaded and described on first use
         if k not in feats:
             f = int(kf_frames[k])
             if f not in cache:
-                g = load_grey(f)
-                cache[f] = None if g is None else _features(g, cfg.loop_features)
+                got, fk = ahead.take(k)
+                if not got:
+                    g = load_grey(f)
+                    fk = None if g is None else _features(g, cfg.loop_features)
+                cache[f] = fk
                 if cache[f] is not None and depth_at.depth_loader is not None and getattr(load_grey, "reads_recording",
                                                                                             False):
                     # grey came from the recording: its depth at the keypoints now (one read of the frame)
@@ -257,55 +352,47 @@ def detect_loops(
     cv2.setRNGSeed(seed)
     verified = 0
     skip_until = -1
-    for b in range(K):
-        cand = cand_of[b]
-        if len(cand) == 0 or b <= skip_until or b % cfg.loop_query_stride:
-            continue
-        same = kf_segment[cand] == kf_segment[b]
-        score = np.zeros(len(cand))
-        keep = np.ones(len(cand), bool)
-        if geometric and np.any(same):
-            # same segment: the overlap the current poses predict decides (appearance is checked below)
-            ov = predicted_overlap(intr, kf_world_from_cam, b, cand[same], depth_at.points_xyz, depth_at.points_kf)
-            keep[same] = ov >= cfg.loop_min_overlap
-            score[same] = 2.0 + ov
-        if not np.any(keep):
-            continue
-        fb = feat(b)
-        if fb is None:
-            continue
-        appearance = ~same | (not geometric)
-        ref = 0.0
-        if np.any(appearance & keep):  # appearance only: thumbnail similarity, relative to the recent neighbours
-            near = [feat(a) for a in range(max(0, b - 3), b)]
-            near = [x for x in near if x is not None]
-            ref = float(np.median([fb.glob @ x.glob for x in near])) if near else 0.0
-            for i in np.nonzero(appearance & keep)[0]:
-                fa = feat(int(cand[i]))
-                score[i] = -1.0 if fa is None else float(fb.glob @ fa.glob)
-        order = np.nonzero(keep)[0]
-        order = order[np.argsort(-score[order], kind="stable")][: cfg.loop_candidates]
-        accepted = 0
-        for i in order:
-            a = int(cand[i])
-            fa = feat(a)
-            if fa is None:
+    try:
+        for b, cand, same, keep, score in plan:
+            if b <= skip_until:
                 continue
-            similarity = float(fb.glob @ fa.glob)
-            if appearance[i] and similarity < 0.5 * ref:
+            fb = feat(b)
+            if fb is None:
                 continue
-            key = ("matches", int(kf_frames[a]), int(kf_frames[b]))
-            if key not in cache:
-                cache[key] = _match(fa.desc, fb.desc)
-            verified += 1
-            loop = _verify(intr, Kcv, a, b, fa, fb, depth_at, cfg, similarity, cache[key])
-            if loop is not None:
-                loops.append(loop)
-                accepted += 1
-                if accepted >= cfg.loop_max_per_keyframe:
-                    break
-        if accepted:
-            skip_until = b + cfg.loop_query_skip
+            appearance = ~same | (not geometric)
+            ref = 0.0
+            if np.any(appearance & keep):  # appearance only: thumbnail similarity, relative to the recent neighbours
+                near = [feat(a) for a in range(max(0, b - 3), b)]
+                near = [x for x in near if x is not None]
+                ref = float(np.median([fb.glob @ x.glob for x in near])) if near else 0.0
+                for i in np.nonzero(appearance & keep)[0]:
+                    fa = feat(int(cand[i]))
+                    score[i] = -1.0 if fa is None else float(fb.glob @ fa.glob)
+            order = np.nonzero(keep)[0]
+            order = order[np.argsort(-score[order], kind="stable")][: cfg.loop_candidates]
+            accepted = 0
+            for i in order:
+                a = int(cand[i])
+                fa = feat(a)
+                if fa is None:
+                    continue
+                similarity = float(fb.glob @ fa.glob)
+                if appearance[i] and similarity < 0.5 * ref:
+                    continue
+                key = ("matches", int(kf_frames[a]), int(kf_frames[b]))
+                if key not in cache:
+                    cache[key] = _match(fa.desc, fb.desc)
+                verified += 1
+                loop = _verify(intr, Kcv, a, b, fa, fb, depth_at, cfg, similarity, cache[key])
+                if loop is not None:
+                    loops.append(loop)
+                    accepted += 1
+                    if accepted >= cfg.loop_max_per_keyframe:
+                        break
+            if accepted:
+                skip_until = b + cfg.loop_query_skip
+    finally:
+        ahead.close()
     n_desc = sum(x is not None for x in feats.values())
     log.info("loop closure: %d verified loops among %d keyframes (%d candidate pairs near in pose, %d keyframes "
              "described, %d pairs matched)", len(loops), K, n_pairs, n_desc, verified)

@@ -128,18 +128,30 @@ class _Model:
         order = np.argsort(d.obs_kf, kind="stable")
         bounds = np.searchsorted(d.obs_kf[order], np.arange(d.num_keyframes + 1))
 
+        def sample(f: int, g):  # (observation rows of keyframe f, their grey values) or None; no side effects
+            k = kf_of.get(int(f))
+            if g is None or k is None:
+                return None
+            m = order[bounds[k]:bounds[k + 1]]
+            xy = np.round(d.obs_uv[m]).astype(np.int64)
+            xy[:, 0] = np.clip(xy[:, 0], 0, g.shape[1] - 1)
+            xy[:, 1] = np.clip(xy[:, 1], 0, g.shape[0] - 1)
+            return m, g[xy[:, 1], xy[:, 0]]
+
+        def keep(sampled) -> None:
+            if sampled is not None:
+                self.obs_grey[sampled[0]] = sampled[1]
+
         def load(f: int):
             g = load_grey(f)
-            k = kf_of.get(int(f))
-            if g is not None and k is not None:
-                m = order[bounds[k]:bounds[k + 1]]
-                xy = np.round(d.obs_uv[m]).astype(np.int64)
-                xy[:, 0] = np.clip(xy[:, 0], 0, g.shape[1] - 1)
-                xy[:, 1] = np.clip(xy[:, 1], 0, g.shape[0] - 1)
-                self.obs_grey[m] = g[xy[:, 1], xy[:, 0]]
+            keep(sample(f, g))
             return g
 
         load.reads_recording = getattr(load_grey, "reads_recording", False)
+        # for loop detection's worker thread: read and sample there, keep the samples here (only for the
+        # keyframes it actually uses, so the points' colours are those of the sequential code)
+        load.parts = (load_grey, sample, keep)
+        load.thread_safe = getattr(load_grey, "thread_safe", False)
         return load
 
     def colour_points(self, rec, load_grey) -> int:
@@ -668,6 +680,7 @@ def _grey_loader(frames, seq=None, data: TrackData | None = None):
         def load(f: int):
             return frames.grey(f) if f in frames else None
 
+        load.thread_safe = True  # reads of a written store (once its index and memory map are open: the caller's first read)
         return load
     if seq is None or not getattr(seq, "random_access", False):
         return None
