@@ -170,7 +170,8 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
     return res
 
 
-__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check", "camera_decision"]
+__all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check", "camera_decision",
+           "residual_noise_px"]
 
 
 def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[float, float],
@@ -207,20 +208,21 @@ def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[f
 
 
 def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000,
-                 split: bool | None = None) -> dict:
+                 split: bool | None = None, noise_px: float | None = None) -> dict:
     """Self-calibration test of the camera model on a bundle-adjusted reconstruction (see the module docstring).
 
     Frees fx, fy of camera 1 in a short BA on a copy of ``rec`` (and, with ``cfg.camera_check_split`` and a
     passing full fit, on copies holding the points first seen in each half of the keyframes); returns
     :func:`camera_decision`'s dict plus ``fx_fit``, ``fy_fit``, ``noise_px`` (robust per-axis spread of the real
-    camera's reprojection residuals in ``rec``) and ``message``. Problems with more than ``max_observations``
+    camera's reprojection residuals in ``rec``; given as ``noise_px`` when the caller measured it already) and
+    ``message``. Problems with more than ``max_observations``
     observations (virtual depth ones included) use every k-th point for the trial (each half too).
     """
     from .colmap import CAMERA_ID
 
     cam = rec.camera(CAMERA_ID)
     fx, fy = float(cam.params[0]), float(cam.params[1])
-    noise = _residual_noise_px(rec, num_keyframes)
+    noise = residual_noise_px(rec, num_keyframes) if noise_px is None else float(noise_px)
     fit = _self_calibrate(cfg, rec, None, max_observations)
     res = camera_decision(cfg, cam.width, cam.height, (fx, fy), fit, noise)
     res.update(fx_fit=float(fit[0]), fy_fit=float(fit[1]), noise_px=float(noise))
@@ -315,7 +317,7 @@ def _first_real_image(rec) -> dict[int, int]:
     return out
 
 
-def _residual_noise_px(rec, num_keyframes: int) -> float:
+def residual_noise_px(rec, num_keyframes: int) -> float:
     """Robust per-axis spread (1.4826 x MAD) of the reprojection residuals of images 1..K (the real camera)."""
     from .colmap import CAMERA_ID, _image_cam_from_world, _project, rec_elements
 

@@ -46,7 +46,7 @@ from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, 
                      mean_reprojection_error, virtual_baseline_m, VIRTUAL_CAMERA_ID)
 from .config import RefineConfig
 from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
-from .safeguard import camera_check, holdout_mask, judge
+from .safeguard import residual_noise_px, camera_check, holdout_mask, judge
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
@@ -229,8 +229,18 @@ class _Model:
             src = kf_poses if priors is None else priors
             pri = {k + 1: src[k, :3, 3] for k in range(d.num_keyframes)}
         ba = bundle_adjust(rec, self.cfg, pri)
+        if (self.cfg.safeguard and self.cfg.camera_check and not self.cfg.refine_intrinsics
+                and rec.exists_camera(VIRTUAL_CAMERA_ID)):
+            # the camera check's noise estimate, while the element index makes it a vectorised pass (the same
+            # number as the check's own loop over the tracks)
+            self.noise = (rec, residual_noise_px(rec, d.num_keyframes))
         forget(rec)
         return rec, st, ba
+
+    def noise_of(self, rec) -> float | None:
+        """The reprojection noise measured right after ``rec``'s bundle adjustment (None: not this model)."""
+        got = getattr(self, "noise", None)
+        return got[1] if got is not None and got[0] is rec else None
 
 
 def _reanchor(data: TrackData, kf_refined: np.ndarray) -> Trajectory:
@@ -596,7 +606,8 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
     held = model.held_out()
     cam = None
     if cfg.camera_check and not cfg.refine_intrinsics and rec.exists_camera(VIRTUAL_CAMERA_ID):
-        cam = camera_check(cfg, rec, data.num_keyframes, split=False)  # the split half: on the kept refinement below
+        cam = camera_check(cfg, rec, data.num_keyframes, split=False,  # the split half: on the kept refinement below
+                           noise_px=model.noise_of(rec))
         if not cam["ok"]:  # BA on a camera model the data reject: not trusted over the VO (loops or not)
             log.warning("safeguard: the camera model is not confirmed (%s); keeping the VO poses. Set camera.fx/fy or "
                         "refine.refine_intrinsics to use the bundle adjustment", cam["message"])
