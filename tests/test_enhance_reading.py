@@ -32,7 +32,7 @@ def michelson(x: np.ndarray) -> float:
 
 
 def enhancer(net, **kw):
-    return UVLEEnhancer(EnhanceConfig(device="cpu", **kw), net=net)
+    return UVLEEnhancer(EnhanceConfig(device="cpu", denoise="none", **kw), net=net)  # the net alone, no pre-filter
 
 
 def test_illumination_reading_keeps_local_contrast_bounded_crushes_it():

@@ -204,7 +204,8 @@ class _Cache:
         if method.startswith("uvle"):  # the Eq. 2 reading is part of the key (weights v2 changed the default)
             from ..enhance.config import EnhanceConfig
 
-            w += f"-{EnhanceConfig().update}-g{EnhanceConfig().max_gain:g}"
+            c = EnhanceConfig()
+            w += f"-{c.update}-g{c.max_gain:g}" + ("" if c.denoise == "none" else f"-dn{c.denoise}{c.denoise_sigma:g}")
         return self.dir / f"{method}-{'quick' if self.quick else 'full'}-v{CACHE_VERSION}-{w}.json"
 
     def get(self, method: str):

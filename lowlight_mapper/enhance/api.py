@@ -21,6 +21,11 @@ Methods (``EnhanceConfig.method``):
 ``zero-dce``, ``zero-dce-pp``
     :mod:`.peers` with the published weights (from ``weights`` or the shared data).
 
+``denoise: auto`` (UVLE-Net paths only; the default since session 5, ``none`` = off) runs
+:func:`denoise_frame` on each frame before the net: a Gaussian blur of ``denoise_sigma`` px
+blended in by how noisy the frame is relative to its brightness (:func:`noise_sigma`,
+:func:`denoise_weight`); frames with little relative noise are returned unchanged, bit for bit.
+
 Every method maps grey to grey; colour frames get the grey gain ``(enhanced + eps) / (grey +
 eps)`` (eps = 2/255, so the gain stays finite near black) applied to their RGB channels, so the
 TSDF mesh is coloured with enhanced colour and every method is treated alike.
@@ -67,6 +72,69 @@ def _flush_denormals() -> None:
     import torch
 
     torch.set_flush_denormal(True)
+
+
+# Immerkaer's noise-estimation kernel, separable: [1, -2, 1] x [1, -2, 1] (the difference of two Laplacians),
+# blind to constant, linear and quadratic intensity (so to smooth shading); Var = 36 sigma^2 for i.i.d. noise
+_NOISE_KERNEL_1D = np.array([1.0, -2.0, 1.0], np.float32)
+
+
+def noise_sigma(grey_f32: np.ndarray, step: int = 3) -> float:
+    """Robust sensor-noise std of a grey ``[0, 1]`` frame, in grey levels (of 255).
+
+    The finest-scale residual (Immerkaer's 3x3 kernel), sampled on every ``step``-th pixel of every
+    ``step``-th row; sigma = 1.4826 x median |residual| / 6 (Gaussian noise). The median, not the
+    mean, so that edges and texture (a minority of pixels) do not count as noise; it is the grouped
+    (interpolated) median of the residual in whole grey levels, so it stays continuous for 8-bit
+    frames, whose residuals are integers.
+    """
+    import cv2
+
+    r = cv2.sepFilter2D(grey_f32, cv2.CV_32F, _NOISE_KERNEL_1D, _NOISE_KERNEL_1D,
+                        borderType=cv2.BORDER_REFLECT)[1:-1:step, 1:-1:step]
+    q = np.abs(r)
+    q *= np.float32(255.0)
+    q += np.float32(0.5)
+    q = q.astype(np.int32).ravel()
+    if q.size == 0:
+        return 0.0
+    hist = np.bincount(np.minimum(q, 4095))
+    cum = np.cumsum(hist)
+    half = q.size / 2.0
+    m = int(np.searchsorted(cum, half))
+    below = float(cum[m - 1]) if m > 0 else 0.0
+    med = m - 0.5 + (half - below) / max(float(hist[m]), 1.0)
+    return max(med, 0.0) * 1.4826 / 6.0
+
+
+def denoise_weight(sigma_gl: float, mean_gl: float, start: float, full: float) -> float:
+    """Blend weight of the blur: relative noise ``r = sigma / mean`` (both in grey levels; mean
+    floored at 0.5) mapped linearly from 0 at ``start`` to 1 at ``full``."""
+    r = sigma_gl / max(mean_gl, 0.5)
+    return float(np.clip((r - start) / (full - start), 0.0, 1.0))
+
+
+def denoise_frame(grey_f32: np.ndarray, cfg: EnhanceConfig) -> tuple[np.ndarray, float]:
+    """``(frame, weight)``: the frame with ``denoise: auto`` applied, and the blur's blend weight.
+
+    Weight 0 (``denoise: none``, or a frame with little noise for its brightness) returns the input
+    array itself. Deterministic per frame (no state), so temporally stable.
+    """
+    if cfg.denoise == "none":
+        return grey_f32, 0.0
+    import cv2
+
+    mean_gl = float(cv2.mean(grey_f32)[0]) * 255.0
+    w = denoise_weight(noise_sigma(grey_f32), mean_gl, cfg.denoise_start, cfg.denoise_full)
+    if w <= 0.0:
+        return grey_f32, 0.0
+    k = 2 * int(np.ceil(2.0 * cfg.denoise_sigma)) + 1  # taps to +-2 sigma (3 for 0.5 px: the 5-tap tails are 3e-4)
+    b = cv2.GaussianBlur(grey_f32, (k, k), cfg.denoise_sigma, borderType=cv2.BORDER_REFLECT_101)
+    if w < 1.0:
+        b -= grey_f32
+        b *= np.float32(w)
+        b += grey_f32
+    return b, w
 
 
 class Enhancer:
@@ -230,6 +298,7 @@ class UVLEEnhancer(Enhancer):
             self.net = self.net.to(memory_format=torch.channels_last)
         self.downscale = cfg.downscale if downscale is None else downscale
         self._prev = None  # smoothed maps of the previous frame
+        self.last_denoise: list[float] = []  # blur weight of each frame of the last call (denoise: auto)
         self.bf16 = _use_bf16(getattr(cfg, "precision", "fp32"), self.dev)
 
     def reset(self) -> None:
@@ -287,6 +356,10 @@ class UVLEEnhancer(Enhancer):
 
         out: list[np.ndarray] = []
         n = self.cfg.iterations
+        if self.cfg.denoise != "none":
+            dn = [denoise_frame(g, self.cfg) for g in greys]
+            greys = [d[0] for d in dn]
+            self.last_denoise = [d[1] for d in dn]
         i = 0
         while i < len(greys):  # frames of one size form one batch
             j = i + 1

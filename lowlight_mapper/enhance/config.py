@@ -30,6 +30,18 @@ class EnhanceConfig:
     # (like CLAHE's clip limit): stops noise-dominated near-black regions being lifted to E = 0.6
     max_gain: float = 3.0
     temporal_smoothing: float = 0.0  # 0..1 exponential smoothing of the maps over frames
+    # UVLE-Net paths only: noise-aware pre-filter before the gain (session 5, docs/notes/enhance.md). none | auto
+    # ("none", not "off": YAML reads an unquoted off as false):
+    # each frame's sensor-noise sigma is estimated (robust median of the finest-scale Laplacian residual, grey
+    # levels) relative to its mean brightness, r = sigma / mean; a Gaussian blur of denoise_sigma px is blended in
+    # with weight clip((r - denoise_start) / (denoise_full - denoise_start), 0, 1). With the defaults only very
+    # dark frames (r >= 0.16, e.g. the darken model's very_dark: r ~ 0.18) are smoothed fully; dim (r ~ 0.04) and
+    # dark (~0.09) frames and clean photos are returned bit-identical. Default auto since session 5: very_dark
+    # confirmed KLT tracks +1.0 % on validation, +0.4 % on bench enhance --quick, dim/dark/photos unchanged
+    denoise: str = "auto"
+    denoise_sigma: float = 0.5  # Gaussian sigma (px) at full strength
+    denoise_start: float = 0.12  # relative noise sigma / mean at which smoothing starts
+    denoise_full: float = 0.16  # relative noise at which the blur is applied fully
     gamma: float = 0.45  # gamma method: exponent
     clahe_clip: float = 2.0  # CLAHE clip limit
     clahe_tiles: int = 8  # CLAHE tiles per side
@@ -56,5 +68,12 @@ class EnhanceConfig:
             raise ValueError(f"iterations must be in 0..8, got {self.iterations}")
         if self.downscale < 0:
             raise ValueError(f"downscale must be >= 1, or 0 (auto), got {self.downscale}")
+        if self.denoise not in ("none", "auto"):
+            raise ValueError(f"denoise must be none or auto, got {self.denoise!r}")
+        if not 0.0 < self.denoise_sigma <= 3.0:
+            raise ValueError(f"denoise_sigma must be in (0, 3] px, got {self.denoise_sigma}")
+        if not 0.0 <= self.denoise_start < self.denoise_full:
+            raise ValueError("denoise_start and denoise_full must satisfy 0 <= start < full, got "
+                             f"{self.denoise_start}, {self.denoise_full}")
         if not 0.0 <= self.temporal_smoothing < 1.0:
             raise ValueError(f"temporal_smoothing must be in [0, 1), got {self.temporal_smoothing}")

@@ -24,7 +24,7 @@ from .config import EnhanceConfig
 log = logging.getLogger(__name__)
 
 #: bump when the stage's output changes for the same config and input
-VERSION = 2  # 2: FrameStore v2 (raw grey, derived colour), grey-only enhancement
+VERSION = 3  # 2: FrameStore v2 (raw grey, derived colour), grey-only enhancement; 3: enhance.denoise auto default
 
 
 def __getattr__(name: str):
