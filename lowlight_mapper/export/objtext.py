@@ -43,6 +43,25 @@ def _compile(numba):
         return _CACHE["k"]
 
     @numba.njit(cache=True, nogil=True)
+    def put_int(buf, pos, n):
+        start = pos
+        if n == 0:
+            buf[pos] = 48
+            return pos + 1
+        while n > 0:
+            buf[pos] = 48 + n % 10
+            n //= 10
+            pos += 1
+        i, j = start, pos - 1
+        while i < j:
+            t = buf[i]
+            buf[i] = buf[j]
+            buf[j] = t
+            i += 1
+            j -= 1
+        return pos
+
+    @numba.njit(cache=True, nogil=True)
     def put_number(buf, pos, x):
         neg = x < 0.0 or (x == 0.0 and np.signbit(x))
         # |x| * 1e8 = p + e exactly (Dekker's product; 1e8 is exact in binary), then round half to even on
@@ -63,48 +82,13 @@ def _compile(numba):
             pos += 1
         ip = r // 100000000
         fp = r - ip * 100000000
-        # integer part
-        if ip == 0:
-            buf[pos] = 48
-            pos += 1
-        else:
-            start = pos
-            while ip > 0:
-                buf[pos] = 48 + ip % 10
-                ip //= 10
-                pos += 1
-            i, j = start, pos - 1
-            while i < j:
-                t = buf[i]
-                buf[i] = buf[j]
-                buf[j] = t
-                i += 1
-                j -= 1
+        pos = put_int(buf, pos, ip)
         buf[pos] = 46  # '.'
         pos += 1
         for k in range(7, -1, -1):
             buf[pos + k] = 48 + fp % 10
             fp //= 10
         return pos + 8
-
-    @numba.njit(cache=True, nogil=True)
-    def put_int(buf, pos, n):
-        start = pos
-        if n == 0:
-            buf[pos] = 48
-            return pos + 1
-        while n > 0:
-            buf[pos] = 48 + n % 10
-            n //= 10
-            pos += 1
-        i, j = start, pos - 1
-        while i < j:
-            t = buf[i]
-            buf[i] = buf[j]
-            buf[j] = t
-            i += 1
-            j -= 1
-        return pos
 
     @numba.njit(cache=True, nogil=True)
     def write(buf, pos, vrows, nrows, faces, with_normals):
