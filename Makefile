@@ -17,8 +17,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[test]'
 	-$(BIN)/pip install -q evo
-	# compile the numba kernels (fusion, depth registration) once, into their cache (else the first run does it)
-	$(BIN)/python -c 'from lowlight_mapper.fuse import kernels as f; from lowlight_mapper.io import kernels as i; f.warm(); i.warm()'
+	# compile the numba kernels (fusion, depth registration, OBJ text) once, into their cache (else the first run does it)
+	$(BIN)/python -c 'from lowlight_mapper.fuse import kernels as f; from lowlight_mapper.io import kernels as i; f.warm(); i.warm(); from lowlight_mapper.export import objtext as o; o.warm()'
 	@touch $(STAMP)
 
 setup: $(STAMP)

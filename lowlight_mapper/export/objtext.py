@@ -157,3 +157,8 @@ def obj_bytes(vertices: np.ndarray, faces: np.ndarray, colors_u8: np.ndarray | N
     buf[:len(head)] = np.frombuffer(head, np.uint8)
     end = kernel(buf, len(head), rows, nrm, f, len(nrm) > 0)
     return buf[:end].tobytes()
+
+
+def warm() -> None:
+    """Compile (first time after an install) or load the kernel from numba's cache."""
+    obj_bytes(np.zeros((3, 3)), np.array([[0, 1, 2]]), np.zeros((3, 4), np.uint8), np.ones((3, 3)))
