@@ -24,6 +24,18 @@ class TrackConfig:
     lk_levels: int = 3  # pyramid levels
     lk_iterations: int = 20  # Lucas-Kanade iterations per level
     fb_threshold_px: float = 1.0  # forward-backward check
+    # Speed knobs (session 5, docs/notes/track.md); the defaults keep the tracker exactly:
+    # backward LK of the FB check on this many pyramid levels (-1 = lk_levels). It starts at the corner's
+    # own position, so it needs no coarse level to come back; 2 levels save ~1.1 ms CPU per frame
+    # (640x480, 200 corners), 1 level ~2.3 ms, but the check then passes more wrong tracks on gross
+    # mismatches (unrelated image: 35 / 45 of 200 survive against 23; tests/test_track_frontend.py
+    # requires < 30) and 1 level cost demo VO accuracy (mean over 10 seeds 0.94 -> 1.08 cm).
+    fb_levels: int = -1
+    # new corners only on frames with fewer live tracks than this share of max_corners (1 = on every frame
+    # that lost one: "replenished to max_corners"). 0.95 / 0.9 detect on 37 % / 21 % of the kitchen's
+    # frames (front end 25 -> 19 / 17 ms CPU) but only 91 % / 70 % of the demo's (22 tracks lost per
+    # frame); 0.9 cost demo VO accuracy (mean over 10 seeds 0.94 -> 1.12 cm), 0.95 about 0.06 cm (1.00).
+    detect_below: float = 1.0
     border_px: int = 8  # tracks closer than this to the border are dropped
     ransac_threshold_px: float = 2.0  # PnP / essential RANSAC inlier threshold
     ransac_iterations: int = 100  # PnP RANSAC iterations
@@ -76,6 +88,10 @@ class TrackConfig:
             raise ValueError(f"lk_levels must be in 0..8, got {self.lk_levels}")
         if self.rgbd_ransac_threshold_px < 0 or self.depth_weight < 0:
             raise ValueError("rgbd_ransac_threshold_px and depth_weight must be >= 0")
+        if not -1 <= self.fb_levels <= 8:
+            raise ValueError(f"fb_levels must be -1 (= lk_levels) or in 0..8, got {self.fb_levels}")
+        if not 0.0 < self.detect_below <= 1.0:
+            raise ValueError(f"detect_below must be in (0, 1], got {self.detect_below}")
         if self.fb_threshold_px <= 0 or self.ransac_threshold_px <= 0:
             raise ValueError("fb_threshold_px and ransac_threshold_px must be > 0")
         if not 0.0 <= self.keyframe_min_tracked <= 1.0:

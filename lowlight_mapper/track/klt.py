@@ -143,8 +143,14 @@ class KLTFrontEnd:
         return grey
 
     def flow(self, pyr_a, pyr_b, uv_a: np.ndarray, levels: int | None = None,
-             uv_guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Track ``uv_a`` from image A to B with the FB check; returns (uv_b, ok mask)."""
+             uv_guess: np.ndarray | None = None, fb_levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Track ``uv_a`` from image A to B with the FB check; returns (uv_b, ok mask).
+
+        ``fb_levels``: pyramid levels of the backward LK (default: those of the forward one). The
+        backward flow starts at ``uv_a`` itself (where a good track returns to), so a good track
+        comes back without the coarse levels; fewer levels are cheaper (LK's cost is per point and
+        level, the pyramids are ~12 % of it) but let more wrong tracks pass (see ``TrackConfig``).
+        """
         import cv2
 
         cfg = self.cfg
@@ -161,7 +167,8 @@ class KLTFrontEnd:
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(pyr_a, pyr_b, p0, guess, winSize=win, maxLevel=lv,
                                               criteria=crit, flags=flags)
-        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(pyr_b, pyr_a, p1, p0.copy(), winSize=win, maxLevel=lv,
+        blv = lv if fb_levels is None or fb_levels < 0 else min(lv, fb_levels)
+        p0r, st2, _ = cv2.calcOpticalFlowPyrLK(pyr_b, pyr_a, p1, p0.copy(), winSize=win, maxLevel=blv,
                                                criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(p0r.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
@@ -174,33 +181,23 @@ class KLTFrontEnd:
         h, w = shape
         return (uv[:, 0] >= b) & (uv[:, 1] >= b) & (uv[:, 0] < w - 1 - b) & (uv[:, 1] < h - 1 - b)
 
-    def _disc(self) -> np.ndarray:
-        """(dy, dx) offsets of the filled circle ``cv2.circle(radius=min_distance, thickness=-1)`` draws
-        around an integer centre (drawn once by OpenCV itself, so stamping it is pixel-identical)."""
-        disc = getattr(self, "_disc_offsets", None)
-        if disc is None:
-            import cv2
-
-            r = int(self.cfg.min_distance)
-            canvas = np.zeros((2 * r + 3, 2 * r + 3), np.uint8)
-            cv2.circle(canvas, (r + 1, r + 1), r, 255, -1)
-            dy, dx = np.nonzero(canvas)
-            disc = self._disc_offsets = (dy - (r + 1), dx - (r + 1))
-        return disc
-
     def detection_mask(self, shape: tuple[int, int], live_uv: np.ndarray) -> np.ndarray:
         """255 where a new corner may go: inside the border, at least ``min_distance`` from live tracks."""
+        import cv2
+
         h, w = shape
         b = self.cfg.border_px
         mask = np.zeros((h, w), np.uint8)
         mask[b:h - b, b:w - b] = 255
-        if len(live_uv):
-            dy, dx = self._disc()
-            c = np.asarray(live_uv, np.float64).astype(np.int64)  # int(x): towards zero, as cv2.circle's caller did
-            ys = (c[:, 1:2] + dy[None, :]).ravel()
-            xs = (c[:, 0:1] + dx[None, :]).ravel()
-            ok = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
-            mask[ys[ok], xs[ok]] = 0
+        r = int(self.cfg.min_distance)
+        # one cv2.circle per track (int(x): towards zero): 0.5 ms CPU for 200 tracks against 1.5 ms for
+        # stamping precomputed disc offsets with numpy fancy indexing (same pixels; session 5)
+        c = np.asarray(live_uv, np.float64).reshape(-1, 2)
+        c = c[np.isfinite(c).all(axis=1)].astype(np.int64)
+        # centres far outside draw nothing either way: clipped there, they stay within cv2's int range
+        c = np.clip(c, -r - 1, [w + r, h + r])
+        for x, y in c.tolist():
+            cv2.circle(mask, (x, y), r, 0, -1)
         return mask
 
     def _candidates(self, grey: np.ndarray, mask: np.ndarray, need: int):
@@ -246,13 +243,15 @@ class KLTFrontEnd:
         pyr = self._pyramid(grey)
         n_tracked = 0
         if self.prev_pyr is not None and len(self.ids):
-            uv, ok = self.flow(self.prev_pyr, pyr, self.uv)
+            uv, ok = self.flow(self.prev_pyr, pyr, self.uv, fb_levels=self.cfg.fb_levels)
             ok &= self._inside(uv, grey.shape)
             self.ids, self.uv = self.ids[ok], uv[ok].astype(np.float32)
             n_tracked = len(self.ids)
         else:
             self.ids, self.uv = _empty()
         need = self.cfg.max_corners - len(self.ids)
+        if len(self.ids) >= self.cfg.detect_below * self.cfg.max_corners:
+            need = 0  # enough live tracks: no detection on this frame (detect_below < 1)
         self.prev_pyr = pyr
         self.prev_grey = grey
         if defer_detection and need > 0:
