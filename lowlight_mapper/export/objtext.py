@@ -17,30 +17,23 @@ or no numba: trimesh's own writer.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
-
-log = logging.getLogger(__name__)
 
 _LIMIT = 4.5e7  # |x| below this: |x| * 1e8 < 2^52, so its integer and fractional parts are exact in float64
 _WIDTH = 20  # at most: sign, 9 integer digits, point, 8 decimals, separator
 
 
+_CACHE: dict = {}
+
+
 def _kernel():
+    """The compiled writer (numba, cached on disk), or None without numba."""
+    if "k" in _CACHE:
+        return _CACHE["k"]
     try:
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency
         return None
-    return _compile(numba)
-
-
-_CACHE: dict = {}
-
-
-def _compile(numba):
-    if "k" in _CACHE:
-        return _CACHE["k"]
 
     @numba.njit(cache=True, nogil=True)
     def put_int(buf, pos, n):

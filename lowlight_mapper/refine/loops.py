@@ -206,6 +206,12 @@ def predicted_overlap(intr: Intrinsics, kf_world_from_cam: np.ndarray, b: int, c
     return inside.mean(1)
 
 
+def _best_candidates(keep: np.ndarray, score: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the kept candidates, best score first (stable), at most ``n``."""
+    idx = np.nonzero(keep)[0]
+    return idx[np.argsort(-score[idx], kind="stable")][:n]
+
+
 class _Prefetch:
     """Describes keyframes (:func:`_features`) in a worker thread, in the order :func:`detect_loops` will ask.
 
@@ -242,8 +248,7 @@ class _Prefetch:
                 for i in np.nonzero(keep)[0]:
                     want(int(cand[i]))
             else:
-                idx = np.nonzero(keep)[0]
-                for i in idx[np.argsort(-score[idx], kind="stable")][:n_candidates]:
+                for i in _best_candidates(keep, score, n_candidates):
                     want(int(cand[i]))
         if len(order) < 2:
             return
@@ -368,10 +373,8 @@ def detect_loops(
                 for i in np.nonzero(appearance & keep)[0]:
                     fa = feat(int(cand[i]))
                     score[i] = -1.0 if fa is None else float(fb.glob @ fa.glob)
-            order = np.nonzero(keep)[0]
-            order = order[np.argsort(-score[order], kind="stable")][: cfg.loop_candidates]
             accepted = 0
-            for i in order:
+            for i in _best_candidates(keep, score, cfg.loop_candidates):
                 a = int(cand[i])
                 fa = feat(a)
                 if fa is None:

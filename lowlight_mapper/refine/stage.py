@@ -46,7 +46,7 @@ from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, 
                      mean_reprojection_error, virtual_baseline_m, VIRTUAL_CAMERA_ID)
 from .config import RefineConfig
 from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
-from .safeguard import residual_noise_px, camera_check, holdout_mask, judge
+from .safeguard import camera_check, holdout_mask, judge, residual_noise_px
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
@@ -110,6 +110,8 @@ class _Model:
             held[:] = False
         self.train = np.nonzero(~held)[0]  # observations bundle adjustment sees
         self.held = np.nonzero(held)[0]  # the safeguard's held-out tracks
+        self.last_obs = None  # (obs_kf, point2D index, grey) of the last build
+        self.noise = None  # (rec, reprojection noise px) measured right after rec's bundle adjustment
 
     def held_out(self):
         """(obs_kf, obs_track, obs_uv, obs_depth_m) of the held-out tracks, or None."""
@@ -117,7 +119,6 @@ class _Model:
             return None
         d, h = self.data, self.held
         return d.obs_kf[h], d.obs_track[h], d.obs_uv[h], d.obs_depth_m[h]
-        self.last_obs = None  # (obs_kf, point2D index, grey) of the last build
 
     def sampling_loader(self, load_grey):
         """``load_grey`` that also samples the grey value at the loaded keyframe's observations (for colours)."""
@@ -239,8 +240,7 @@ class _Model:
 
     def noise_of(self, rec) -> float | None:
         """The reprojection noise measured right after ``rec``'s bundle adjustment (None: not this model)."""
-        got = getattr(self, "noise", None)
-        return got[1] if got is not None and got[0] is rec else None
+        return self.noise[1] if self.noise is not None and self.noise[0] is rec else None
 
 
 def _reanchor(data: TrackData, kf_refined: np.ndarray) -> Trajectory:
