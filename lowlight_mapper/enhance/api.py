@@ -275,31 +275,104 @@ def auto_downscale(height: int) -> int:
     return f
 
 
+def _cuda_possible() -> bool:
+    """Whether this machine may have a CUDA device, without importing torch (its import costs seconds)."""
+    return any(os.path.exists(p) for p in ("/dev/nvidiactl", "/dev/nvidia0", "/dev/dxg"))
+
+
+def _uvle_backend(cfg: EnhanceConfig, net=None) -> tuple[str, object]:
+    """``("opencv", onnx path)`` or ``("torch", None)``: which runtime runs UVLE-Net (``enhance.backend``)."""
+    from ..errors import ConfigError
+    from .uvle_onnx import shipped_weights_path, sidecar_for, sidecar_path
+
+    if net is not None or cfg.backend == "torch":
+        return "torch", None
+    weights = shipped_weights_path() if cfg.weights is None else cfg.weights
+    if cfg.backend == "opencv":
+        if cfg.device == "cuda" or cfg.precision == "bf16":
+            raise ConfigError(f"enhance.backend: opencv runs fp32 on the CPU, not device={cfg.device} "
+                              f"precision={cfg.precision}")
+        side = sidecar_for(weights)
+        if side is None:
+            raise ConfigError(f"enhance.backend: opencv needs {sidecar_path(weights)}, the ONNX copy written with "
+                              f"these weights (lowlight-mapper train writes one); none matches {weights}")
+        return "opencv", side
+    # auto: opencv where it is the same computation (fp32 on the CPU) and the weights have their copy
+    if cfg.device == "cuda" or cfg.precision == "bf16" or (cfg.device == "auto" and _cuda_possible()):
+        return "torch", None
+    side = sidecar_for(weights)
+    if side is None:
+        log.info("UVLE-Net: %s has no matching ONNX copy; running it with torch", weights)
+        return "torch", None
+    return "opencv", side
+
+
+def area_downscale(x: np.ndarray, hs: int, ws: int) -> np.ndarray:
+    """``(B, 1, H, W)`` -> ``(B, 1, hs, ws)`` box means, as ``torch.nn.functional.interpolate(mode="area")``
+    (adaptive average pooling: output cell i averages rows ``floor(i H / hs)`` to ``ceil((i + 1) H / hs)``)."""
+    import cv2
+
+    b, _, h, w = x.shape
+    if (h, w) == (hs, ws):
+        return x
+    out = np.empty((b, 1, hs, ws), np.float32)
+    if h % hs == 0 and w % ws == 0:  # whole cells: OpenCV's area resize is exactly the box mean
+        for k in range(b):
+            out[k, 0] = cv2.resize(x[k, 0], (ws, hs), interpolation=cv2.INTER_AREA)
+        return out
+    r0 = (np.arange(hs) * h) // hs
+    r1 = -((-(np.arange(hs) + 1) * h) // hs)
+    c0 = (np.arange(ws) * w) // ws
+    c1 = -((-(np.arange(ws) + 1) * w) // ws)
+    area = ((r1 - r0)[:, None] * (c1 - c0)[None, :]).astype(np.float64)
+    for k in range(b):
+        ii = np.zeros((h + 1, w + 1), np.float64)
+        ii[1:, 1:] = x[k, 0].astype(np.float64).cumsum(0).cumsum(1)
+        sums = ii[r1][:, c1] - ii[r0][:, c1] - ii[r1][:, c0] + ii[r0][:, c0]
+        out[k, 0] = sums / area
+    return out
+
+
 class UVLEEnhancer(Enhancer):
-    """UVLE-Net; ``downscale`` > 1 = fast path. Temporal smoothing = EMA of the (low-res) maps."""
+    """UVLE-Net; ``downscale`` > 1 = fast path. Temporal smoothing = EMA of the (low-res) maps.
+
+    The network runs on OpenCV's DNN module (``backend`` ``"opencv"``: no torch import) or on torch
+    (``"torch"``: CUDA, bf16, weights given as a module or without an ONNX copy); see ``EnhanceConfig.backend``.
+    """
 
     def __init__(self, cfg: EnhanceConfig, downscale: int | None = None, net=None):
         super().__init__(cfg)
-        from .uvle import load_weights
+        self.backend, onnx_path = _uvle_backend(cfg, net)
+        self.meta = {}
+        if self.backend == "opencv":
+            from .uvle_onnx import OpenCVMaps
 
-        set_threads_from_env()
-        _flush_denormals()
-        self.dev = _torch_device(cfg.device)
-        if net is None:
-            net, self.meta = load_weights(cfg.weights)
+            self.cv_net = OpenCVMaps(onnx_path)
+            self.dev = None
+            self.bf16 = False
         else:
-            self.meta = {}
-        self.net = net.to(self.dev).eval()
-        if self.dev.type == "cpu":
-            import torch
+            from .uvle import load_weights
 
-            # NHWC convolutions are ~30 % cheaper on CPU here, and the maps come out in the
-            # (h, w, n) order the OpenCV resize wants
-            self.net = self.net.to(memory_format=torch.channels_last)
+            set_threads_from_env()
+            _flush_denormals()
+            self.dev = _torch_device(cfg.device)
+            if net is None:
+                net, self.meta = load_weights(cfg.weights)
+            self.net = net.to(self.dev).eval()
+            if self.dev.type == "cpu":
+                import torch
+
+                # NHWC convolutions are ~30 % cheaper on CPU here, and the maps come out in the
+                # (h, w, n) order the OpenCV resize wants
+                self.net = self.net.to(memory_format=torch.channels_last)
+            self.bf16 = _use_bf16(getattr(cfg, "precision", "fp32"), self.dev)
         self.downscale = cfg.downscale if downscale is None else downscale
         self._prev = None  # smoothed maps of the previous frame
         self.last_denoise: list[float] = []  # blur weight of each frame of the last call (denoise: auto)
-        self.bf16 = _use_bf16(getattr(cfg, "precision", "fp32"), self.dev)
+
+    @property
+    def on_cpu(self) -> bool:
+        return self.backend == "opencv" or self.dev.type == "cpu"
 
     def reset(self) -> None:
         self._prev = None
@@ -308,21 +381,31 @@ class UVLEEnhancer(Enhancer):
         """The downscale factor for frames of ``height`` rows (``downscale: 0`` = :func:`auto_downscale`)."""
         return auto_downscale(height) if self.downscale == 0 else self.downscale
 
-    def small_frame(self, x):
-        """``(B, 1, h, w)``: the frame at the maps' resolution (area-downscaled by :meth:`factor`)."""
-        import torch.nn.functional as F
-
-        h, w = x.shape[-2:]
+    def _small_size(self, h: int, w: int) -> tuple[int, int]:
         f = self.factor(h)
         if f <= 1:
+            return h, w
+        return max(1, round(h / f)), max(1, round(w / f))
+
+    def small_frame(self, x):
+        """``(B, 1, h, w)``: the frame at the maps' resolution (area-downscaled by :meth:`factor`);
+        a torch tensor for the torch backend, a numpy array for OpenCV's."""
+        h, w = x.shape[-2:]
+        hs, ws = self._small_size(h, w)
+        if (hs, ws) == (h, w):
             return x
-        hs, ws = max(1, round(h / f)), max(1, round(w / f))
+        if isinstance(x, np.ndarray):
+            return area_downscale(x, hs, ws)
+        import torch.nn.functional as F
+
         return F.interpolate(x, size=(hs, ws), mode="area")
 
     def maps_lowres(self, x, small=None):
         """``(B, n, h, w)`` maps at the estimation resolution for ``(B, 1, H, W)`` input."""
         n = self.cfg.iterations
         x = self.small_frame(x) if small is None else small
+        if self.backend == "opencv":
+            return self.cv_net.maps(x)[:, :n]
         if self.dev.type == "cpu":
             import torch
 
@@ -334,8 +417,6 @@ class UVLEEnhancer(Enhancer):
 
     def _smooth(self, maps):
         """Exponential smoothing of the maps over frames (in order), ``temporal_smoothing`` = weight of the past."""
-        import torch
-
         a = self.cfg.temporal_smoothing
         if a <= 0:
             return maps
@@ -346,14 +427,27 @@ class UVLEEnhancer(Enhancer):
                 m = a * self._prev + (1.0 - a) * m
             self._prev = m
             sm.append(m)
+        if isinstance(maps, np.ndarray):
+            return np.concatenate(sm, 0)
+        import torch
+
         return torch.cat(sm, 0)
 
-    def _enhance_grey(self, greys, colors):
+    def _lowres_cpu(self, greys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
+        """(small frames ``(B, 1, h, w)``, smoothed maps ``(B, n, h, w)`` or None for n = 0), numpy."""
+        n = self.cfg.iterations
+        if self.backend == "opencv":
+            small = self.small_frame(np.stack(greys)[:, None])
+            return small, (self._smooth(self.maps_lowres(None, small)) if n > 0 else None)
         import torch
-        import torch.nn.functional as F
 
-        from .uvle import apply_maps, apply_maps_illumination
+        with torch.inference_mode():
+            x = _stack(greys, self.dev)
+            small = self.small_frame(x)
+            maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
+            return small.numpy(), (None if maps is None else maps.numpy())
 
+    def _enhance_grey(self, greys, colors):
         out: list[np.ndarray] = []
         n = self.cfg.iterations
         if self.cfg.denoise != "none":
@@ -365,40 +459,51 @@ class UVLEEnhancer(Enhancer):
             j = i + 1
             while j < len(greys) and greys[j].shape == greys[i].shape:
                 j += 1
-            with torch.inference_mode():
-                x = _stack(greys[i:j], self.dev)
-                small = self.small_frame(x)
-                maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
+            batch = greys[i:j]
+            if self.on_cpu:
+                small, maps = self._lowres_cpu(batch)
                 if maps is None:
-                    out += [g.copy() for g in greys[i:j]]
+                    out += [g.copy() for g in batch]
                 elif self.cfg.update == "illumination":
-                    if self.dev.type == "cpu":
-                        out += [_apply_gain_cpu(g, sm[0], m, n, self.cfg.max_gain) for g, sm, m in
-                                zip(greys[i:j], small.numpy(), maps.numpy())]
-                    else:
-                        y = apply_maps_illumination(x, small, maps, n, self.cfg.max_gain)
-                        out += list(y[:, 0].float().cpu().numpy())
-                elif self.dev.type == "cpu":
+                    out += [_apply_gain_cpu(g, sm[0], m, n, self.cfg.max_gain) for g, sm, m in zip(batch, small, maps)]
+                else:
                     # CPU: OpenCV's bilinear resize (same half-pixel convention as F.interpolate with
                     # align_corners=False) and in-place numpy updates are ~3x faster than torch here
-                    out += [_apply_cpu(g, m, n, self.cfg.update, self.cfg.max_gain) for g, m in zip(greys[i:j], maps.numpy())]
-                else:
-                    if maps.shape[-2:] != x.shape[-2:]:
-                        maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
-                    y = apply_maps(x, maps, n, self.cfg.update)
-                    if self.cfg.max_gain > 0:
-                        y = torch.minimum(y, (x + GAIN_EPS) * self.cfg.max_gain - GAIN_EPS)
-                    out += list(y[:, 0].float().cpu().numpy())
+                    out += [_apply_cpu(g, m, n, self.cfg.update, self.cfg.max_gain) for g, m in zip(batch, maps)]
+            else:
+                out += self._enhance_torch(batch)
             i = j
         return out
+
+    def _enhance_torch(self, batch: list[np.ndarray]) -> list[np.ndarray]:
+        """One same-size batch on a torch device other than the CPU (CUDA)."""
+        import torch
+        import torch.nn.functional as F
+
+        from .uvle import apply_maps, apply_maps_illumination
+
+        n = self.cfg.iterations
+        with torch.inference_mode():
+            x = _stack(batch, self.dev)
+            small = self.small_frame(x)
+            maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
+            if maps is None:
+                return [g.copy() for g in batch]
+            if self.cfg.update == "illumination":
+                y = apply_maps_illumination(x, small, maps, n, self.cfg.max_gain)
+                return list(y[:, 0].float().cpu().numpy())
+            if maps.shape[-2:] != x.shape[-2:]:
+                maps = F.interpolate(maps, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            y = apply_maps(x, maps, n, self.cfg.update)
+            if self.cfg.max_gain > 0:
+                y = torch.minimum(y, (x + GAIN_EPS) * self.cfg.max_gain - GAIN_EPS)
+            return list(y[:, 0].float().cpu().numpy())
 
 
 def _apply_gain_cpu(grey: np.ndarray, small: np.ndarray, maps_small: np.ndarray, n: int,
                     max_gain: float = 0.0) -> np.ndarray:
     """``illumination`` reading on CPU: bounded updates on the ``(h, w)`` small frame, gain upsampled."""
     import cv2
-
-    from .uvle import GAIN_EPS
 
     y = small.astype(np.float32, copy=True)
     t = np.empty_like(y)

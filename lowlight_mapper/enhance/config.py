@@ -50,6 +50,11 @@ class EnhanceConfig:
     # AVX512-BF16; maps differ by < 3e-3) | auto (bf16 where supported, else fp32). CUDA: always fp32
     precision: str = "fp32"
     device: str = "auto"  # auto | cpu | cuda
+    # UVLE-Net's network runtime (session 6): auto | opencv | torch. opencv = OpenCV's DNN module on the weights'
+    # ONNX copy (uvle_net.onnx beside uvle_net.pt; train writes one): the same maps to ~1e-7 at torch's speed on
+    # the CPU without importing torch (2-3 s per process here). auto = opencv on the CPU when the weights have a
+    # matching ONNX copy and fp32 is asked for; torch otherwise (CUDA, bf16, weights without a copy)
+    backend: str = "auto"
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -60,6 +65,8 @@ class EnhanceConfig:
             raise ValueError(f"precision must be fp32, bf16 or auto, got {self.precision!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.backend not in ("auto", "opencv", "torch"):
+            raise ValueError(f"backend must be auto, opencv or torch, got {self.backend!r}")
         if self.max_gain != 0 and self.max_gain < 1.0:
             raise ValueError(f"max_gain must be 0 (off) or >= 1, got {self.max_gain}")
         if self.batch_size < 1:

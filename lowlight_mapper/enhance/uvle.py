@@ -64,6 +64,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .uvle_onnx import shipped_weights_path  # noqa: F401  (re-exported: the weights' path needs no torch)
+
 log = logging.getLogger(__name__)
 
 WEIGHTS_FORMAT = "uvle-net"
@@ -215,18 +217,8 @@ class UVLENet(nn.Module):
 # ------------------------------------------------------------------------------------------------
 
 
-def shipped_weights_path() -> Path:
-    """Path of the weights shipped in the package (``lowlight_mapper/weights/uvle_net.pt``)."""
-    try:
-        from importlib.resources import files
-
-        return Path(str(files("lowlight_mapper") / "weights" / "uvle_net.pt"))
-    except (ImportError, ModuleNotFoundError, TypeError):  # pragma: no cover
-        return Path(__file__).resolve().parent.parent / "weights" / "uvle_net.pt"
-
-
 def save_weights(net: UVLENet, path: str | Path, meta: dict | None = None) -> Path:
-    """Write versioned weights atomically (temp name, then rename)."""
+    """Write versioned weights atomically (temp name, then rename), and their ONNX copy ``path.onnx``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION,
@@ -235,6 +227,10 @@ def save_weights(net: UVLENet, path: str | Path, meta: dict | None = None) -> Pa
     tmp = path.with_name(path.name + ".tmp")
     torch.save(blob, tmp)
     tmp.replace(path)
+    # the ONNX copy the torch-free CPU runtime uses (enhance.backend: auto/opencv), tied to these bytes
+    from .uvle_onnx import write_sidecar
+
+    write_sidecar({k: v.numpy() for k, v in blob["state_dict"].items()}, path)
     return path
 
 
