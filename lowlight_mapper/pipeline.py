@@ -485,7 +485,11 @@ def run_pipeline(
         if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
             # the fusion's compiled kernels: ~0.3 s from numba's cache, or compiled here (~7 s of CPU,
             # off the critical path) on the first run after an install
-            warm_imports(calls=("lowlight_mapper.fuse.kernels:warm",) if rec.fuse.kernels != "open3d" else ())
+            # torch only when the enhancer runs on it (UVLE-Net on the CPU runs on OpenCV: no torch at all)
+            from .enhance.api import uses_torch
+
+            mods = tuple(m for m in WARM_MODULES if m != "torch" or uses_torch(rec.enhance))
+            warm_imports(mods, calls=("lowlight_mapper.fuse.kernels:warm",) if rec.fuse.kernels != "open3d" else ())
         if not dry_run:
             atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
         digests = recording_digest(recording)
@@ -764,7 +768,7 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
                  later_timeout_s: float = 60.0, calls: Iterable[str] = ()) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
-    Loading torch, Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
+    Loading torch (when the enhancer runs on it), Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
     when each is imported by the stage that first needs it; most of it is reading and relocating
     shared libraries, which overlaps with the enhance stage's work. ``later`` modules are imported
     once :func:`warm_later` is called (or after ``later_timeout_s``). A module a stage imports while

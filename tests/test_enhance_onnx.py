@@ -147,3 +147,15 @@ def test_opencv_backend_refuses_cuda_and_bf16():
             get_enhancer(EnhanceConfig(backend="opencv", **kw))
     with pytest.raises(ConfigError):
         get_enhancer(EnhanceConfig(backend="onnxruntime"))
+
+
+def test_pipeline_warms_torch_only_for_enhancers_that_run_on_it(monkeypatch):
+    from lowlight_mapper.enhance.api import uses_torch
+
+    monkeypatch.setattr(api, "_cuda_possible", lambda: False)
+    assert not uses_torch(EnhanceConfig())
+    assert not uses_torch(EnhanceConfig(method="clahe"))
+    assert uses_torch(EnhanceConfig(backend="torch"))
+    assert uses_torch(EnhanceConfig(method="zero-dce"))
+    monkeypatch.setattr(api, "_cuda_possible", lambda: True)
+    assert uses_torch(EnhanceConfig())

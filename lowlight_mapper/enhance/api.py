@@ -307,6 +307,18 @@ def _uvle_backend(cfg: EnhanceConfig, net=None) -> tuple[str, object]:
     return "opencv", side
 
 
+def uses_torch(cfg: EnhanceConfig) -> bool:
+    """Whether :func:`get_enhancer` ``(cfg)`` runs on torch (the pipeline then imports it ahead)."""
+    if cfg.method in ("zero-dce", "zero-dce-pp"):
+        return True
+    if cfg.method not in ("uvle", "uvle-fast", "uvle-full"):
+        return False
+    try:
+        return _uvle_backend(cfg)[0] == "torch"
+    except Exception:  # noqa: BLE001 - a bad config is reported by the stage itself
+        return False
+
+
 def area_downscale(x: np.ndarray, hs: int, ws: int) -> np.ndarray:
     """``(B, 1, H, W)`` -> ``(B, 1, hs, ws)`` box means, as ``torch.nn.functional.interpolate(mode="area")``
     (adaptive average pooling: output cell i averages rows ``floor(i H / hs)`` to ``ceil((i + 1) H / hs)``)."""
