@@ -87,6 +87,9 @@ def test_training_lowers_exposure_loss_and_resume_is_exact(photo_dir, tmp_path):
     seen = []
     meta = train(cfg, photo_dir, tmp_path / "a.pt", on_step=lambda s, p: seen.append(p["ecl"]))
     assert meta["steps"] == 30 and (tmp_path / "a.pt").is_file() and (tmp_path / "a.pt.ckpt").is_file()
+    from lowlight_mapper.enhance.uvle_onnx import sidecar_for
+
+    assert sidecar_for(tmp_path / "a.pt") == tmp_path / "a.onnx"  # the trained weights run without torch too
     assert np.mean(seen[-5:]) < 0.6 * np.mean(seen[:5])  # dark photos get brighter towards E = 0.6
 
     # 4 steps straight == 2 steps + resume to 4

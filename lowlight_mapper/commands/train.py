@@ -6,7 +6,8 @@ from __future__ import annotations
 def register(sub) -> None:
     p = sub.add_parser("train", help="train UVLE-Net (unsupervised, Eqs. 3-6 of the paper) on a folder of photos")
     p.add_argument("--data", required=True, help="folder of photographs (e.g. SICE), read as grey")
-    p.add_argument("--out", required=True, help="output weights file (.pt); checkpoints go to OUT.ckpt")
+    p.add_argument("--out", required=True, help="output weights file (.pt; its ONNX copy for the torch-free CPU "
+                   "runtime goes beside it, .onnx); checkpoints go to OUT.ckpt")
     p.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
     p.add_argument("--crop", type=int, default=128, help="random crop side in pixels (default 128)")
     p.add_argument("--batch", type=int, default=8, help="crops per step (default 8)")
@@ -64,7 +65,9 @@ def run(args) -> int:
         raise ConfigError(f"train: {e}") from None
     meta = train(cfg, args.data, args.out, resume=args.resume)
     loss = meta.get("loss_last100", {})
-    print(f"wrote {args.out}: {meta['steps']} steps in {meta['wall_s']:.0f} s on {meta['images']} images; "
+    from pathlib import Path
+
+    print(f"wrote {args.out} (and {Path(args.out).with_suffix('.onnx').name}): {meta['steps']} steps in {meta['wall_s']:.0f} s on {meta['images']} images; "
           f"loss (last 100 steps) total {loss.get('total', float('nan')):.3f} "
           f"ecl {loss.get('ecl', float('nan')):.4f} isl {loss.get('isl', float('nan')):.5f} idl {loss.get('idl', float('nan')):.4f}")
     return 0
