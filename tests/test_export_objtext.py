@@ -42,3 +42,22 @@ def test_write_obj_file_and_fallback(tmp_path):
     assert obj_bytes(v * 1e10, f) is None
     M.write_obj(v * 1e10, f, None, tmp_path / "b.obj")  # trimesh's writer takes over
     assert (tmp_path / "b.obj").read_bytes() == _trimesh_obj(v * 1e10, f, None, None, "lowlight_mapper mesh (metres)")
+
+
+def test_kernel_comes_from_numbas_cache_in_a_new_process():
+    """The kernel is compiled once per install, not per process (inner functions were recompiled every
+    time: 2-3 s per export), and read-only inputs (trimesh caches them) use the same compiled signature."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from lowlight_mapper.export import objtext, objkernels\n"
+            "objtext.warm()\n"
+            "v = np.random.default_rng(0).random((50, 3)); n = v.copy(); f = np.arange(48).reshape(16, 3)\n"
+            "for a in (v, n, f): a.setflags(write=False)\n"
+            "assert objtext.obj_bytes(v, f, None, n) is not None\n"
+            "s = objkernels.write.stats\n"
+            "print(len(objkernels.write.signatures), sum(s.cache_hits.values()), sum(s.cache_misses.values()))\n")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, timeout=300)  # compiles if needed
+    res = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, timeout=300)
+    assert res.stdout.split() == ["1", "1", "0"]

@@ -27,96 +27,13 @@ _CACHE: dict = {}
 
 
 def _kernel():
-    """The compiled writer (numba, cached on disk), or None without numba."""
+    """The compiled writer (numba, cached on disk: :mod:`.objkernels`), or None without numba."""
     if "k" in _CACHE:
         return _CACHE["k"]
     try:
-        import numba
+        from .objkernels import write
     except ImportError:  # pragma: no cover - numba is a dependency
         return None
-
-    @numba.njit(cache=True, nogil=True)
-    def put_int(buf, pos, n):
-        start = pos
-        if n == 0:
-            buf[pos] = 48
-            return pos + 1
-        while n > 0:
-            buf[pos] = 48 + n % 10
-            n //= 10
-            pos += 1
-        i, j = start, pos - 1
-        while i < j:
-            t = buf[i]
-            buf[i] = buf[j]
-            buf[j] = t
-            i += 1
-            j -= 1
-        return pos
-
-    @numba.njit(cache=True, nogil=True)
-    def put_number(buf, pos, x):
-        neg = x < 0.0 or (x == 0.0 and np.signbit(x))
-        # |x| * 1e8 = p + e exactly (Dekker's product; 1e8 is exact in binary), then round half to even on
-        # the exact value: only where d is exactly one half does the residual e decide
-        a = abs(x)
-        p = a * 1e8
-        c = 134217729.0 * a
-        ah = c - (c - a)
-        al = a - ah
-        e = ((ah * 1e8 - p) + al * 1e8)  # 1e8 splits exactly into itself (its low half is zero)
-        q = np.floor(p)
-        d = p - q
-        r = np.int64(q)
-        if d > 0.5 or (d == 0.5 and (e > 0.0 or (e == 0.0 and (r & 1) == 1))):
-            r += 1
-        if neg:
-            buf[pos] = 45  # '-'
-            pos += 1
-        ip = r // 100000000
-        fp = r - ip * 100000000
-        pos = put_int(buf, pos, ip)
-        buf[pos] = 46  # '.'
-        pos += 1
-        for k in range(7, -1, -1):
-            buf[pos + k] = 48 + fp % 10
-            fp //= 10
-        return pos + 8
-
-    @numba.njit(cache=True, nogil=True)
-    def write(buf, pos, vrows, nrows, faces, with_normals):
-        for i in range(vrows.shape[0]):
-            buf[pos] = 118  # 'v'
-            pos += 1
-            for k in range(vrows.shape[1]):
-                buf[pos] = 32
-                pos = put_number(buf, pos + 1, vrows[i, k])
-            buf[pos] = 10
-            pos += 1
-        for i in range(nrows.shape[0]):
-            buf[pos] = 118
-            buf[pos + 1] = 110  # 'vn'
-            pos += 2
-            for k in range(3):
-                buf[pos] = 32
-                pos = put_number(buf, pos + 1, nrows[i, k])
-            buf[pos] = 10
-            pos += 1
-        for i in range(faces.shape[0]):
-            buf[pos] = 102  # 'f'
-            pos += 1
-            for k in range(3):
-                buf[pos] = 32
-                pos = put_int(buf, pos + 1, faces[i, k] + 1)
-                if with_normals:
-                    buf[pos] = 47
-                    buf[pos + 1] = 47  # '//'
-                    pos = put_int(buf, pos + 2, faces[i, k] + 1)
-            buf[pos] = 10
-            pos += 1
-        buf[pos] = 10  # the empty last line
-        return pos + 1
-
     _CACHE["k"] = write
     return write
 
@@ -136,8 +53,11 @@ def obj_bytes(vertices: np.ndarray, faces: np.ndarray, colors_u8: np.ndarray | N
             return None
         rows = np.concatenate([v, c[:, :3].astype(np.float64) / 255.0], axis=1)
     nrm = np.zeros((0, 3), np.float64) if normals is None else np.asarray(normals, np.float64).reshape(-1, 3)
-    rows = np.ascontiguousarray(rows)
-    nrm = np.ascontiguousarray(nrm)
+    # C-contiguous and writeable (trimesh caches read-only arrays): one signature, the one warm() compiles,
+    # so the kernel comes from numba's cache instead of being compiled again for a read-only variant
+    rows = np.require(rows, np.float64, ["C", "W"])
+    nrm = np.require(nrm, np.float64, ["C", "W"])
+    f = np.require(f, np.int64, ["C", "W"])
     if not (np.isfinite(rows).all() and np.isfinite(nrm).all()) or (len(rows) and np.abs(rows).max() >= _LIMIT) \
             or (len(nrm) and np.abs(nrm).max() >= _LIMIT) or (len(f) and (f.min() < 0 or f.max() >= 10 ** 15)):
         return None
