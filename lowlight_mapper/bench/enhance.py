@@ -192,7 +192,7 @@ class _Cache:
         import hashlib
         from pathlib import Path
 
-        from ..enhance.uvle import shipped_weights_path
+        from ..enhance.uvle_onnx import shipped_weights_path
 
         self.dir = Path(out) / ".enhance-cache" if out else None
         wp = Path(weights) if weights else shipped_weights_path()
@@ -205,7 +205,10 @@ class _Cache:
             from ..enhance.config import EnhanceConfig
 
             c = EnhanceConfig()
+            from ..enhance.api import uses_torch
+
             w += f"-{c.update}-g{c.max_gain:g}" + ("" if c.denoise == "none" else f"-dn{c.denoise}{c.denoise_sigma:g}")
+            w += "-torch" if uses_torch(c) else "-opencv"  # the runtime: same frames to a grey level, other speed
         return self.dir / f"{method}-{'quick' if self.quick else 'full'}-v{CACHE_VERSION}-{w}.json"
 
     def get(self, method: str):
