@@ -141,6 +141,12 @@ def test_bad_onnx_file_is_a_one_line_input_error(tmp_path):
         OpenCVMaps(p)
 
 
+def test_missing_weights_are_an_input_error(tmp_path):
+    for backend in ("auto", "opencv", "torch"):
+        with pytest.raises(InputError, match="not found"):
+            get_enhancer(EnhanceConfig(weights=str(tmp_path / "none.pt"), backend=backend))
+
+
 def test_opencv_backend_refuses_cuda_and_bf16():
     for kw in ({"device": "cuda"}, {"precision": "bf16"}):
         with pytest.raises(ConfigError, match="opencv"):

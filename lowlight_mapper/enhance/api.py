@@ -288,6 +288,10 @@ def _uvle_backend(cfg: EnhanceConfig, net=None) -> tuple[str, object]:
     if net is not None or cfg.backend == "torch":
         return "torch", None
     weights = shipped_weights_path() if cfg.weights is None else cfg.weights
+    if not os.path.isfile(weights):
+        from ..errors import InputError
+
+        raise InputError(weights, "UVLE-Net weights not found")
     if cfg.backend == "opencv":
         if cfg.device == "cuda" or cfg.precision == "bf16":
             raise ConfigError(f"enhance.backend: opencv runs fp32 on the CPU, not device={cfg.device} "
