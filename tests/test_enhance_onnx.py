@@ -106,6 +106,7 @@ def test_auto_uses_opencv_on_the_cpu_and_never_imports_torch():
 def test_auto_falls_back_to_torch(monkeypatch, tmp_path):
     monkeypatch.setattr(api, "_cuda_possible", lambda: False)
     assert get_enhancer(EnhanceConfig(precision="bf16")).backend == "torch"  # bf16 is torch's
+    assert get_enhancer(EnhanceConfig(precision="auto")).backend == "torch"  # (bf16 where oneDNN has it)
     monkeypatch.setattr(api, "_cuda_possible", lambda: True)
     assert get_enhancer(EnhanceConfig()).backend == "torch"  # a GPU may be there: torch decides
     assert get_enhancer(EnhanceConfig(device="cpu")).backend == "opencv"

@@ -302,7 +302,7 @@ def _uvle_backend(cfg: EnhanceConfig, net=None) -> tuple[str, object]:
                               f"these weights (lowlight-mapper train writes one); none matches {weights}")
         return "opencv", side
     # auto: opencv where it is the same computation (fp32 on the CPU) and the weights have their copy
-    if cfg.device == "cuda" or cfg.precision == "bf16" or (cfg.device == "auto" and _cuda_possible()):
+    if cfg.device == "cuda" or cfg.precision != "fp32" or (cfg.device == "auto" and _cuda_possible()):
         return "torch", None
     side = sidecar_for(weights)
     if side is None:
