@@ -51,6 +51,8 @@ class BuildStats:
     points: int = 0
     observations: int = 0
     extra: dict = field(default_factory=dict)
+    #: the keypoints of images 1..K as built (index k: image k + 1), for :func:`export_model`
+    keypoints: list = field(default_factory=list, repr=False)
 
 
 def make_camera(intr: Intrinsics):
@@ -301,10 +303,12 @@ def build_reconstruction(
         rec.add_rig(rig)
     else:
         rec.add_camera_with_trivial_rig(cam)
+    keypoints = []
     for k in range(K):
         name = image_names[k] if image_names else f"{int(kf_frames[k]):06d}.grey.png"
         sel = order[start[k]:start[k] + counts[k]]
         kp = np.ascontiguousarray(obs_uv[sel], np.float64).reshape(-1, 2)
+        keypoints.append(kp)
         img = pycolmap.Image(name=name, keypoints=kp, camera_id=CAMERA_ID, image_id=k + 1)
         if not baseline_m:
             rec.add_image_with_trivial_frame(img, _rigid_from_world_from_cam(kf_world_from_cam[k]))
@@ -325,25 +329,36 @@ def build_reconstruction(
         rec.add_image(vimg)
         rec.register_frame(k + 1)
     points, st = initialise_points(intr, kf_world_from_cam, obs_kf, obs_track, obs_uv, obs_depth_m, cfg)
+    st.keypoints = keypoints
     rec_elements.pop(id(rec), None)
-    el_pid, el_img, el_p2d, el_uv = [], [], [], []
+    # every point's elements: its observations in the real images, then (RGB-D) those with depth in the virtual ones
+    img_of = (obs_kf.astype(np.int64) + 1).tolist()
+    p2d_of = p2d.tolist()
+    vimg_of = (obs_kf.astype(np.int64) + K + 1).tolist()
+    el_idx, el_virtual, el_pid = [], [], []  # per element: observation, virtual or not, point id
     for tid, (X, idx) in points.items():
         track = pycolmap.Track()
-        els = [(int(obs_kf[m]) + 1, int(p2d[m]), obs_uv[m]) for m in idx]
-        if baseline_m:
-            els += [(K + int(obs_kf[m]) + 1, int(p2d[m]), obs_uv[m] - [intr.fx * baseline_m / obs_depth_m[m], 0.0])
-                    for m in idx if valid_d[m]]
-        for iid, j, _ in els:
-            track.add_element(iid, j)
+        il = idx.tolist()
+        for m in il:
+            track.add_element(img_of[m], p2d_of[m])
+        vl = idx[valid_d[idx]].tolist() if baseline_m else []
+        for m in vl:
+            track.add_element(vimg_of[m], p2d_of[m])
         pid = rec.add_point3D(X, track)
-        for iid, j, uvm in els:
-            el_pid.append(pid)
-            el_img.append(iid)
-            el_p2d.append(j)
-            el_uv.append(uvm)
+        el_idx += il + vl
+        el_virtual += [False] * len(il) + [True] * len(vl)
+        el_pid += [pid] * (len(il) + len(vl))
     # element index for vectorised outlier filtering (see filter_observations)
-    rec_elements[id(rec)] = {"pid": np.array(el_pid, np.int64), "image": np.array(el_img, np.int64),
-                             "p2d": np.array(el_p2d, np.int64), "uv": np.array(el_uv, np.float64).reshape(-1, 2)}
+    el_idx = np.array(el_idx, np.int64)
+    virtual = np.array(el_virtual, bool)
+    el_uv = np.array(obs_uv[el_idx], np.float64).reshape(-1, 2)
+    if virtual.any():
+        vm = el_idx[virtual]
+        el_uv[virtual] = obs_uv[vm] - np.stack([intr.fx * baseline_m / obs_depth_m[vm], np.zeros(len(vm))], 1)
+    img = obs_kf[el_idx].astype(np.int64) + 1
+    img[virtual] += K
+    rec_elements[id(rec)] = {"pid": np.array(el_pid, np.int64), "image": img, "p2d": p2d[el_idx].astype(np.int64),
+                             "uv": el_uv}
     st.points = rec.num_points3D()
     st.observations = int(rec.compute_num_observations())
     log.info("reconstruction: %d keyframes, %d of %d tracks as points (%d from depth, %d triangulated), %d observations",
@@ -351,29 +366,35 @@ def build_reconstruction(
     return rec, p2d, st
 
 
-def export_model(rec, num_keyframes: int):
-    """A copy of ``rec`` without the virtual depth images: camera 1, images 1..K, points seen twice or more."""
+def export_model(rec, num_keyframes: int, keypoints: list | None = None):
+    """A copy of ``rec`` without the virtual depth images: camera 1, images 1..K, points seen twice or more.
+
+    ``keypoints``: the images' keypoints as built (:attr:`BuildStats.keypoints`), read from ``rec`` otherwise."""
     import pycolmap
 
     if not rec.exists_camera(VIRTUAL_CAMERA_ID):
         return pycolmap.Reconstruction(rec)
     out = pycolmap.Reconstruction()
     out.add_camera_with_trivial_rig(make_camera_like(rec.camera(CAMERA_ID)))
+    posed = set()
     for k in range(num_keyframes):
         iid = k + 1
         if not rec.exists_image(iid):
             continue
         src = rec.image(iid)
-        kp = np.array([p.xy for p in src.points2D]).reshape(-1, 2)
+        if keypoints is not None and k < len(keypoints) and len(keypoints[k]) == src.num_points2D():
+            kp = keypoints[k]
+        else:
+            kp = np.array([p.xy for p in src.points2D]).reshape(-1, 2)
         img = pycolmap.Image(name=src.name, keypoints=kp, camera_id=CAMERA_ID, image_id=iid)
         if src.has_pose:
             out.add_image_with_trivial_frame(img, src.cam_from_world())
+            posed.add(iid)
         else:
             out.add_image_with_trivial_frame(img)
     for pid in rec.point3D_ids():
         p = rec.point3D(pid)
-        els = [(e.image_id, e.point2D_idx) for e in p.track.elements if e.image_id <= num_keyframes
-               and out.exists_image(e.image_id) and out.image(e.image_id).has_pose]
+        els = [(e.image_id, e.point2D_idx) for e in p.track.elements if e.image_id in posed]
         if len(els) < 2:
             continue
         track = pycolmap.Track()

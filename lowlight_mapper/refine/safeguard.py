@@ -125,16 +125,17 @@ def track_consistency(intr: Intrinsics, kf_world_from_cam: np.ndarray, obs_kf: n
 
 def step_changes(kf_refined: np.ndarray, kf_vo: np.ndarray, kf_segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Change of each consecutive keyframe step (same segment) between VO and refinement: (metres, degrees)."""
-    dt, dr = [], []
-    for k in range(len(kf_vo) - 1):
-        if kf_segment[k] != kf_segment[k + 1]:
-            continue
-        a = invert_pose(kf_vo[k]) @ kf_vo[k + 1]
-        b = invert_pose(kf_refined[k]) @ kf_refined[k + 1]
-        d = invert_pose(a) @ b
-        dt.append(float(np.linalg.norm(d[:3, 3])))
-        dr.append(float(np.degrees(np.linalg.norm(so3_log(d[:3, :3])))))
-    return np.array(dt), np.array(dr)
+    k = np.nonzero(np.asarray(kf_segment)[:-1] == np.asarray(kf_segment)[1:])[0] if len(kf_vo) > 1 else np.zeros(0, int)
+    if len(k) == 0:
+        return np.array([]), np.array([])
+    kf_vo, kf_refined = np.asarray(kf_vo, np.float64), np.asarray(kf_refined, np.float64)
+    a = invert_pose(kf_vo[k]) @ kf_vo[k + 1]
+    b = invert_pose(kf_refined[k]) @ kf_refined[k + 1]
+    d = invert_pose(a) @ b
+    rv = so3_log(d[:, :3, :3])
+    # the norms one step at a time (as numbers of the per-step loop, bit for bit)
+    return (np.array([float(np.linalg.norm(v)) for v in d[:, :3, 3]]),
+            np.array([float(np.degrees(np.linalg.norm(v))) for v in rv]))
 
 
 def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np.ndarray, kf_segment: np.ndarray,
@@ -171,7 +172,7 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
 
 
 __all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check", "camera_decision",
-           "residual_noise_px"]
+           "residual_noise_px", "first_real_images"]
 
 
 def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[float, float],
@@ -231,10 +232,12 @@ def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: i
     return _finish(res, fx, fy)
 
 
-def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict, max_observations: int = 30000) -> dict:
+def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict, max_observations: int = 30000,
+                       first: dict[int, int] | None = None) -> dict:
     """The split-half part of :func:`camera_check` on ``rec`` (the refinement the safeguard would keep), given the
     full fit's result ``full``. The stage runs it after the held-out judgement, so that a refinement bent by a
-    wrong loop (whose halves disagree for that reason) is first redone without the loop."""
+    wrong loop (whose halves disagree for that reason) is first redone without the loop. ``first``:
+    :func:`first_real_images` of ``rec`` when the caller measured it already."""
     from .colmap import CAMERA_ID
 
     cam = rec.camera(CAMERA_ID)
@@ -242,8 +245,10 @@ def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict, m
     res = dict(full)
     K = num_keyframes
     if res["ok"] and res["conclusive"] and K >= 2 * _MIN_HALF_KEYFRAMES:
-        halves = (_self_calibrate(cfg, rec, (1, K // 2), max_observations),
-                  _self_calibrate(cfg, rec, (K // 2 + 1, K), max_observations))
+        if first is None:
+            first = first_real_images(rec, K)  # the halves' copies have rec's points and ids
+        halves = (_self_calibrate(cfg, rec, (1, K // 2), max_observations, first),
+                  _self_calibrate(cfg, rec, (K // 2 + 1, K), max_observations, first))
         if all(h is not None for h in halves):
             res.update(camera_decision(cfg, cam.width, cam.height, (fx, fy), (res["fx_fit"], res["fy_fit"]),
                                        res["noise_px"], halves))
@@ -269,9 +274,11 @@ _MIN_HALF_KEYFRAMES = 8  # each half of the split test needs this many keyframes
 _MIN_HALF_OBSERVATIONS = 1000
 
 
-def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, max_observations: int):
+def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, max_observations: int,
+                    first: dict[int, int] | None = None):
     """(fx, fy) after a short BA with the focal freed on a copy of ``rec``; ``keyframes`` (lo, hi): only the points
-    whose first real keyframe (image id) lies in [lo, hi], the pose of image lo fixed. None: too few observations."""
+    whose first real keyframe (image id) lies in [lo, hi], the pose of image lo fixed. None: too few observations.
+    ``first``: :func:`first_real_images` of ``rec`` when the caller has it."""
     import dataclasses
 
     import pycolmap
@@ -282,7 +289,8 @@ def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, m
     const = None
     if keyframes is not None:
         lo, hi = keyframes
-        first = _first_real_image(trial)
+        if first is None:
+            first = _first_real_loop(trial)
         keep_first = {pid: f for pid, f in first.items() if lo <= f <= hi}
         for pid in list(trial.point3D_ids()):
             if pid not in keep_first:
@@ -304,16 +312,37 @@ def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, m
     return float(p[0]), float(p[1])
 
 
-def _first_real_image(rec) -> dict[int, int]:
-    """point id -> smallest image id among its observations by camera 1 (the keyframes; virtual depth images excluded)."""
+def first_real_images(rec, num_keyframes: int) -> dict[int, int]:
+    """point id -> smallest image id among its observations by camera 1 (the keyframes; virtual depth images
+    excluded). Vectorised over the build's element index while it matches ``rec`` (then every keyframe 1..K is a
+    registered camera-1 image), else a loop over the tracks."""
+    from .colmap import CAMERA_ID, rec_elements
+
+    E = rec_elements.get(id(rec))
+    if E is not None and len(E["pid"]):
+        real = E["image"] <= num_keyframes
+        pid, img = E["pid"][real], E["image"][real]
+        u = np.unique(E["pid"])
+        if len(u) == rec.num_points3D() and all(rec.exists_point3D(int(p)) for p in u) \
+                and all(rec.exists_image(k) and rec.image(k).camera_id == CAMERA_ID and rec.image(k).has_pose
+                        for k in range(1, num_keyframes + 1)):
+            order = np.lexsort((img, pid))
+            pid, img = pid[order], img[order]
+            head = np.r_[True, pid[1:] != pid[:-1]] if len(pid) else np.zeros(0, bool)
+            return dict(zip(pid[head].tolist(), img[head].tolist()))
+    return _first_real_loop(rec)
+
+
+def _first_real_loop(rec) -> dict[int, int]:
+    """:func:`first_real_images` through the tracks."""
     from .colmap import CAMERA_ID
 
     real = {iid for iid in rec.reg_image_ids() if rec.image(iid).camera_id == CAMERA_ID}
     out = {}
     for pid in rec.point3D_ids():
-        ids = [e.image_id for e in rec.point3D(pid).track.elements if e.image_id in real]
-        if ids:
-            out[pid] = min(ids)
+        f = min((e.image_id for e in rec.point3D(pid).track.elements if e.image_id in real), default=None)
+        if f is not None:
+            out[pid] = f
     return out
 
 

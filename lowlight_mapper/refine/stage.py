@@ -46,7 +46,7 @@ from .colmap import (build_reconstruction, bundle_adjust, export_model, forget, 
                      mean_reprojection_error, virtual_baseline_m, VIRTUAL_CAMERA_ID)
 from .config import RefineConfig
 from .loops import SparseDepth, detect_loops, loop_scale, loop_edges_consistent, odometry_edges, optimise_pose_graph
-from .safeguard import camera_check, holdout_mask, judge, residual_noise_px
+from .safeguard import camera_check, first_real_images, holdout_mask, judge, residual_noise_px
 from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
@@ -112,6 +112,7 @@ class _Model:
         self.held = np.nonzero(held)[0]  # the safeguard's held-out tracks
         self.last_obs = None  # (obs_kf, point2D index, grey) of the last build
         self.noise = None  # (rec, reprojection noise px) measured right after rec's bundle adjustment
+        self.first = None  # (rec, point id -> first keyframe image id), taken at the same time
 
     def held_out(self):
         """(obs_kf, obs_track, obs_uv, obs_depth_m) of the held-out tracks, or None."""
@@ -235,6 +236,8 @@ class _Model:
             # the camera check's noise estimate, while the element index makes it a vectorised pass (the same
             # number as the check's own loop over the tracks)
             self.noise = (rec, residual_noise_px(rec, d.num_keyframes))
+            if self.cfg.camera_check_split:  # the split test's points per half, from the same index
+                self.first = (rec, first_real_images(rec, d.num_keyframes))
         forget(rec)
         return rec, st, ba
 
@@ -242,45 +245,64 @@ class _Model:
         """The reprojection noise measured right after ``rec``'s bundle adjustment (None: not this model)."""
         return self.noise[1] if self.noise is not None and self.noise[0] is rec else None
 
+    def first_of(self, rec) -> dict | None:
+        """:func:`first_real_images` of ``rec`` taken right after its bundle adjustment (None: not this model)."""
+        return self.first[1] if self.first is not None and self.first[0] is rec else None
+
 
 def _reanchor(data: TrackData, kf_refined: np.ndarray) -> Trajectory:
-    """Refined poses for every frame with a VO pose: VO motion from the keyframes before/after, blended by time."""
-    from scipy.spatial.transform import Rotation, Slerp
+    """Refined poses for every frame with a VO pose: VO motion from the keyframes before/after, blended by time.
+
+    The neighbours are found per frame; the products and the slerp run batched (the same floating-point operations
+    per frame as one ``Slerp`` per frame: the trajectory is bit for bit the one of the per-frame loop)."""
+    from scipy.spatial.transform import Rotation
 
     fidx, ts, vo = data.frame_pose_table()
     kf_frames = data.kf_frames
     kf_vo = data.kf_world_from_cam
     seg_of_frame = dict(zip(data.frame_index.tolist(), data.frame_segment.tolist()))
     kf_t = dict(zip(fidx.tolist(), ts.tolist()))
-    out_t, out_T = [], []
-    for f, t, T_vo in zip(fidx, ts, vo):
+    same_of: dict = {}
+    rows, kp_of, kn_of, w_of = [], [], [], []
+    for n, (f, t) in enumerate(zip(fidx.tolist(), ts.tolist())):
         s = seg_of_frame.get(int(f))
-        same = np.nonzero(data.kf_segment == s)[0] if s is not None else np.arange(len(kf_frames))
+        same = same_of.get(s)
+        if same is None:
+            same = same_of[s] = np.nonzero(data.kf_segment == s)[0] if s is not None else np.arange(len(kf_frames))
         if len(same) == 0:
             continue
         before = same[kf_frames[same] <= f]
         after = same[kf_frames[same] >= f]
-        cands = []
-        if len(before):
-            kp = before[-1]
-            cands.append((kp, kf_refined[kp] @ invert_pose(kf_vo[kp]) @ T_vo))
-        if len(after):
-            kn = after[0]
-            cands.append((kn, kf_refined[kn] @ invert_pose(kf_vo[kn]) @ T_vo))
-        if len(cands) == 2 and cands[0][0] != cands[1][0]:
-            ta = kf_t.get(int(kf_frames[cands[0][0]]), None)
-            tb = kf_t.get(int(kf_frames[cands[1][0]]), None)
+        kp = int(before[-1]) if len(before) else -1
+        kn = int(after[0]) if len(after) else -1
+        w = -1.0  # one neighbour (or the frame is a keyframe): its re-anchored pose
+        if kp >= 0 and kn >= 0 and kp != kn:
+            ta = kf_t.get(int(kf_frames[kp]), None)
+            tb = kf_t.get(int(kf_frames[kn]), None)
             w = 0.5 if ta is None or tb is None or tb <= ta else float(np.clip((t - ta) / (tb - ta), 0, 1))
-            A, B = cands[0][1], cands[1][1]
-            sl = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))
-            T = np.eye(4)
-            T[:3, :3] = sl([w]).as_matrix()[0]
-            T[:3, 3] = (1 - w) * A[:3, 3] + w * B[:3, 3]
-        else:
-            T = cands[0][1]
-        out_t.append(t)
-        out_T.append(T)
-    return Trajectory(np.array(out_t), np.array(out_T).reshape(-1, 4, 4))
+        elif kp < 0:
+            kp, kn = kn, -1
+        rows.append(n)
+        kp_of.append(kp)
+        kn_of.append(kn)
+        w_of.append(w)
+    if not rows:
+        return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+    rows, kp_of, kn_of, w_of = np.array(rows), np.array(kp_of), np.array(kn_of), np.array(w_of)
+    anchor = np.array([kf_refined[k] @ invert_pose(kf_vo[k]) for k in range(len(kf_frames))]).reshape(-1, 4, 4)
+    out_T = anchor[kp_of] @ vo[rows]
+    two = w_of >= 0
+    if np.any(two):
+        A = out_T[two]
+        B = anchor[kn_of[two]] @ vo[rows[two]]
+        w = w_of[two]
+        ra, rb = Rotation.from_matrix(A[:, :3, :3]), Rotation.from_matrix(B[:, :3, :3])
+        rot = ra * Rotation.from_rotvec((ra.inv() * rb).as_rotvec() * w[:, None])  # Slerp([0, 1], [a, b])(w)
+        T = np.tile(np.eye(4), (len(w), 1, 1))
+        T[:, :3, :3] = rot.as_matrix()
+        T[:, :3, 3] = (1 - w)[:, None] * A[:, :3, 3] + w[:, None] * B[:, :3, 3]
+        out_T[two] = T
+    return Trajectory(ts[rows], out_T)
 
 
 def _write_model(rec, out_dir: Path) -> None:
@@ -430,7 +452,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
         elif cfg.depth_graph == "auto":
             log.info("depth graph: not run (auto: only where the camera check rejects the BA; it was %s)",
                      stats.get("safeguard", {}).get("decision", "not judged"))
-    model_out = export_model(rec, K)
+    model_out = export_model(rec, K, st.keypoints)
     stats.update({"points": int(model_out.num_points3D()), "observations": int(model_out.compute_num_observations()),
                   "tracks_triangulated": int(st.points), "tracks_rejected": int(st.tracks_rejected),
                   "tracks_short": int(st.tracks_short),
@@ -616,7 +638,7 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
     guard = {"decision": "accepted", "checks": [verdict]}
     if cam is not None:
         guard["camera"] = cam
-    if verdict["ok"] and not _split_ok(cfg, rec, data, guard):
+    if verdict["ok"] and not _split_ok(cfg, model, rec, data, guard):
         return _keep_vo(model, kf_vo, ba, seg_links, guard)
     if verdict["ok"]:
         log.info("safeguard: refinement accepted (held-out tracks %.3f -> %.3f px, largest step change %.3f m)",
@@ -630,7 +652,7 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
         kf2 = keyframe_poses(rec2, data.num_keyframes, kf_vo)
         v2 = judge(cfg, data.intrinsics, kf_vo, kf2, data.kf_segment, held, intr_refined=_camera_of(rec2, data))
         guard["checks"].append(v2)
-        if v2["ok"] and not _split_ok(cfg, rec2, data, guard):
+        if v2["ok"] and not _split_ok(cfg, model, rec2, data, guard):
             return _keep_vo(model, kf_vo, ba, seg_links, guard)
         if v2["ok"]:
             log.warning("safeguard: kept the bundle adjustment without the %d loop(s)", len(fresh))
@@ -643,7 +665,7 @@ def _safeguard(cfg: RefineConfig, model: _Model, data: TrackData, kf_vo, kf_pose
     return _keep_vo(model, kf_vo, ba, seg_links, guard)
 
 
-def _split_ok(cfg: RefineConfig, rec, data: TrackData, guard: dict) -> bool:
+def _split_ok(cfg: RefineConfig, model: _Model, rec, data: TrackData, guard: dict) -> bool:
     """The camera check's split-half test on the refinement about to be kept (``guard['camera']`` updated; a
     failure sets the decision ``camera_rejected``)."""
     cam = guard.get("camera")
@@ -651,7 +673,7 @@ def _split_ok(cfg: RefineConfig, rec, data: TrackData, guard: dict) -> bool:
         return True
     from .safeguard import camera_split_check
 
-    guard["camera"] = cam = camera_split_check(cfg, rec, data.num_keyframes, cam)
+    guard["camera"] = cam = camera_split_check(cfg, rec, data.num_keyframes, cam, first=model.first_of(rec))
     if cam["ok"]:
         return True
     log.warning("safeguard: the camera model is not confirmed (%s); keeping the VO poses. Set camera.fx/fy or "
