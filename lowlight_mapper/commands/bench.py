@@ -16,6 +16,8 @@ def register(sub) -> None:
     p.add_argument("--enhancers", default=None, help="track: comma-separated enhancers for our tracker (default: all)")
     p.add_argument("--peer-enhancers", default=None, help="track: enhancers the peer trackers run under (default: --enhancers)")
     p.add_argument("--o3d-enhancers", default=None, help="track: enhancers Open3D odometry runs under (default: --peer-enhancers)")
+    p.add_argument("--methods", default=None, type=lambda v: [m for m in v.split(",") if m],
+                   help="enhance: comma-separated methods to measure (default: all; e.g. uvle)")
     p.set_defaults(func=run)
 
 
