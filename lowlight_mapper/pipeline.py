@@ -768,8 +768,8 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
                  later_timeout_s: float = 60.0, calls: Iterable[str] = ()) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
-    Loading torch (when the enhancer runs on it), Open3D, pycolmap, matplotlib and trimesh takes 2-3 s of a 10 s recording's budget
-    when each is imported by the stage that first needs it; most of it is reading and relocating
+    Loading torch (when the enhancer runs on it), Open3D, pycolmap, matplotlib and trimesh takes 2-3 s
+    of a 10 s recording's budget when each is imported by the stage that first needs it; most of it is reading and relocating
     shared libraries, which overlaps with the enhance stage's work. ``later`` modules are imported
     once :func:`warm_later` is called (or after ``later_timeout_s``). A module a stage imports while
     the thread is still on it is simply waited for (Python's per-module import lock), and a stage
