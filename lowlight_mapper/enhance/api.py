@@ -275,6 +275,10 @@ def auto_downscale(height: int) -> int:
     return f
 
 
+UVLE_METHODS = ("uvle", "uvle-fast", "uvle-full")  # UVLEEnhancer
+PEER_METHODS = ("zero-dce", "zero-dce-pp")  # PeerEnhancer (torch); every other method: ClassicEnhancer
+
+
 def _cuda_possible() -> bool:
     """Whether this machine may have a CUDA device, without importing torch (its import costs seconds)."""
     return any(os.path.exists(p) for p in ("/dev/nvidiactl", "/dev/nvidia0", "/dev/dxg"))
@@ -313,9 +317,9 @@ def _uvle_backend(cfg: EnhanceConfig, net=None) -> tuple[str, object]:
 
 def uses_torch(cfg: EnhanceConfig) -> bool:
     """Whether :func:`get_enhancer` ``(cfg)`` runs on torch (the pipeline then imports it ahead)."""
-    if cfg.method in ("zero-dce", "zero-dce-pp"):
+    if cfg.method in PEER_METHODS:
         return True
-    if cfg.method not in ("uvle", "uvle-fast", "uvle-full"):
+    if cfg.method not in UVLE_METHODS:
         return False
     try:
         return _uvle_backend(cfg)[0] == "torch"
@@ -449,18 +453,22 @@ class UVLEEnhancer(Enhancer):
 
         return torch.cat(sm, 0)
 
+    def _lowres(self, batch: list[np.ndarray]):
+        """(frames ``(B, 1, H, W)``, small frames ``(B, 1, h, w)``, smoothed maps ``(B, n, h, w)`` or None for
+        n = 0) of a same-size batch, as the backend's arrays (numpy for OpenCV's, tensors for torch: call it
+        under ``torch.inference_mode``)."""
+        x = np.stack(batch)[:, None] if self.backend == "opencv" else _stack(batch, self.dev)
+        small = self.small_frame(x)
+        return x, small, (self._smooth(self.maps_lowres(x, small)) if self.cfg.iterations > 0 else None)
+
     def _lowres_cpu(self, greys: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray | None]:
-        """(small frames ``(B, 1, h, w)``, smoothed maps ``(B, n, h, w)`` or None for n = 0), numpy."""
-        n = self.cfg.iterations
+        """(small frames, smoothed maps or None) of :meth:`_lowres`, as numpy arrays."""
         if self.backend == "opencv":
-            small = self.small_frame(np.stack(greys)[:, None])
-            return small, (self._smooth(self.maps_lowres(None, small)) if n > 0 else None)
+            return self._lowres(greys)[1:]
         import torch
 
         with torch.inference_mode():
-            x = _stack(greys, self.dev)
-            small = self.small_frame(x)
-            maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
+            _, small, maps = self._lowres(greys)
             return small.numpy(), (None if maps is None else maps.numpy())
 
     def _enhance_grey(self, greys, colors):
@@ -500,9 +508,7 @@ class UVLEEnhancer(Enhancer):
 
         n = self.cfg.iterations
         with torch.inference_mode():
-            x = _stack(batch, self.dev)
-            small = self.small_frame(x)
-            maps = self._smooth(self.maps_lowres(x, small)) if n > 0 else None
+            x, small, maps = self._lowres(batch)
             if maps is None:
                 return [g.copy() for g in batch]
             if self.cfg.update == "illumination":
@@ -606,10 +612,8 @@ def get_enhancer(cfg: EnhanceConfig) -> Enhancer:
     except ValueError as e:
         raise ConfigError(f"enhance: {e}") from None
     m = cfg.method
-    if m in ("uvle", "uvle-fast"):
-        return UVLEEnhancer(cfg)
-    if m == "uvle-full":
-        return UVLEEnhancer(cfg, downscale=1)
-    if m in ("zero-dce", "zero-dce-pp"):
+    if m in UVLE_METHODS:
+        return UVLEEnhancer(cfg, downscale=1 if m == "uvle-full" else None)
+    if m in PEER_METHODS:
         return PeerEnhancer(cfg)
     return ClassicEnhancer(cfg)
