@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	-$(BIN)/pip install -q evo
 	# compile the numba kernels (fusion, depth registration, OBJ text) once, into their cache (else the first run does it)
-	$(BIN)/python -c 'from lowlight_mapper.fuse import kernels as f; from lowlight_mapper.io import kernels as i; f.warm(); i.warm(); from lowlight_mapper.export import objtext as o; o.warm()'
+	$(BIN)/python -c 'from lowlight_mapper.fuse import kernels as f; from lowlight_mapper.io import kernels as i; f.warm(); i.warm(); from lowlight_mapper.export import objtext as o; o.warm(); from lowlight_mapper.track import kernels as t; t.warm()'
 	@touch $(STAMP)
 
 setup: $(STAMP)

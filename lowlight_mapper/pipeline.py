@@ -483,13 +483,9 @@ def run_pipeline(
         if not dry_run:
             passive_openmp()
         if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
-            # the fusion's compiled kernels: ~0.3 s from numba's cache, or compiled here (~7 s of CPU,
-            # off the critical path) on the first run after an install
-            # torch only when the enhancer runs on it (UVLE-Net on the CPU runs on OpenCV: no torch at all)
-            from .enhance.api import uses_torch
-
-            mods = tuple(m for m in WARM_MODULES if m != "torch" or uses_torch(rec.enhance))
-            warm_imports(mods, calls=("lowlight_mapper.fuse.kernels:warm",) if rec.fuse.kernels != "open3d" else ())
+            # only what the stages of this invocation need (``--only refine`` loads neither Open3D nor trimesh)
+            to_run = [only_name] if only_name else names[names.index(from_name):] if from_name else names
+            warm_imports(**warm_plan(rec, to_run))
         if not dry_run:
             atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
         digests = recording_digest(recording)
@@ -696,12 +692,47 @@ def passive_openmp() -> None:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
 
-#: what the stages import, in the order they need it (enhance: torch; track: cv2, matplotlib for
-#: stats.png; refine: scipy, pycolmap); :data:`WARM_LATER` waits for :func:`warm_later` (the pipeline
-#: calls it once enhance is done): imported while enhance runs, they took CPU from it (and from track
-#: beside it); track and refine leave a core idle part of the time
-WARM_MODULES = ("torch", "cv2", "matplotlib.pyplot", "scipy.sparse.csgraph", "scipy.optimize", "pycolmap")
-WARM_LATER = ("open3d", "trimesh")
+#: what the stages import (``module``) or load (``module:function``, called), in the order they need it:
+#: enhance torch (only where UVLE-Net runs on it), track cv2, its compiled kernel and matplotlib (stats.png),
+#: refine scipy and pycolmap, fuse Open3D and its compiled kernels (~0.3 s from numba's cache, ~7 s of CPU
+#: to compile on the first run after an install). All of it is loaded while enhance runs (session 7: with
+#: UVLE-Net on OpenCV's DNN module enhance leaves ~0.7 core-seconds idle; loaded later, beside track, the
+#: same imports held up its first ~25 frames by ~0.5 s). trimesh (export only) is left to the export stage.
+WARM_MODULES = ("torch", "cv2", "lowlight_mapper.track.kernels:warm", "matplotlib.pyplot", "scipy.sparse.csgraph",
+                "scipy.optimize", "pycolmap", "open3d", "lowlight_mapper.fuse.kernels:warm")
+#: held back until :func:`warm_later` (the pipeline calls it once enhance is done); none by default
+WARM_LATER: tuple[str, ...] = ()
+#: the stage that needs each warm module / call first (the plan keeps only those of stages that run)
+WARM_NEEDED_BY = {"torch": "10_enhance", "cv2": "20_track", "matplotlib.pyplot": "20_track",
+                  "lowlight_mapper.track.kernels:warm": "20_track",
+                  "scipy.sparse.csgraph": "30_refine", "scipy.optimize": "30_refine", "pycolmap": "30_refine",
+                  "open3d": "40_fuse", "lowlight_mapper.fuse.kernels:warm": "40_fuse", "trimesh": "50_export"}
+
+
+def warm_plan(rec: Any, to_run: Iterable[str]) -> dict:
+    """The arguments of :func:`warm_imports` for a run of the stages ``to_run`` with recipe ``rec``.
+
+    :data:`WARM_MODULES` without those of stages that do not run (``--only refine`` loads neither Open3D
+    nor the kernels), without torch unless the enhancer runs on it (UVLE-Net on the CPU runs on OpenCV),
+    without the tracker's kernel for the ORB front end and the fusion's for ``fuse.kernels: open3d``.
+    """
+    from .enhance.api import uses_torch
+
+    need = set(to_run)
+    skip = set()
+    if not uses_torch(rec.enhance):
+        skip.add("torch")
+    if rec.track.frontend == "orb":
+        skip.add("lowlight_mapper.track.kernels:warm")
+    if rec.fuse.kernels == "open3d":
+        skip.add("lowlight_mapper.fuse.kernels:warm")
+
+    def keep(names):
+        return tuple(n for n in names if n not in skip and WARM_NEEDED_BY.get(n) in need)
+
+    return {"modules": keep(WARM_MODULES), "later": keep(WARM_LATER)}
+
+
 _warmed = False
 _warm_gate = None  # threading.Event: set when the later modules may be imported
 WARM_STATS: dict = {}  # cpu_s: CPU time of the warm-import thread (it shows in the CPU time of the stages it overlapped)
@@ -768,15 +799,15 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
                  later_timeout_s: float = 60.0, calls: Iterable[str] = ()) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
-    Loading torch (when the enhancer runs on it), Open3D, pycolmap, matplotlib and trimesh takes 2-3 s
-    of a 10 s recording's budget when each is imported by the stage that first needs it; most of it is reading and relocating
-    shared libraries, which overlaps with the enhance stage's work. ``later`` modules are imported
-    once :func:`warm_later` is called (or after ``later_timeout_s``). A module a stage imports while
-    the thread is still on it is simply waited for (Python's per-module import lock), and a stage
-    that needs a ``later`` module earlier imports it itself. Open3D is imported without dash and
-    plotly (:func:`defer_open3d_plotly`). ``calls``: ``"module:function"`` names called after the
-    imports (e.g. loading the fusion's compiled kernels, or compiling them on the first run after an
-    install). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
+    Loading Open3D, pycolmap, matplotlib, numba's compiled kernels (and torch, when the enhancer runs on
+    it) takes 2-3 s of a 10 s recording's budget when each is imported by the stage that first needs it;
+    most of it is reading and relocating shared libraries, which overlaps with the enhance stage's work.
+    An entry ``"module:function"`` imports the module and calls the function (e.g. loading compiled
+    kernels, or compiling them on the first run after an install). ``later`` entries wait until
+    :func:`warm_later` is called (or ``later_timeout_s``); ``calls`` run after everything. A module a
+    stage imports while the thread is still on it is simply waited for (Python's per-module import
+    lock), and a stage that needs a ``later`` module earlier imports it itself. Open3D is imported
+    without dash and plotly (:func:`defer_open3d_plotly`). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
     """
     global _warmed, _warm_gate
     if _warmed:
@@ -786,7 +817,7 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
     import threading
 
     gate = _warm_gate = threading.Event()
-    later = tuple(later)
+    modules, later = tuple(modules), tuple(later)
 
     def work():
         import importlib as il
@@ -804,19 +835,16 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
             defer_open3d_plotly()
         except Exception as e:  # noqa: BLE001 - then Open3D is imported whole
             log.debug("open3d plotly stand-in not installed: %s", e)
-        for i, m in enumerate(tuple(modules) + later):
-            if i == len(tuple(modules)) and later:
+        for i, m in enumerate(modules + later + tuple(calls)):
+            if i == len(modules) and later:
                 gate.wait(timeout=later_timeout_s)
+            mod, _, fn = m.partition(":")
             try:
-                il.import_module(m)
-            except Exception as e:  # noqa: BLE001 - a stage that needs it reports the failure itself
+                loaded = il.import_module(mod)
+                if fn:
+                    getattr(loaded, fn)()
+            except Exception as e:  # noqa: BLE001 - a stage that needs it reports the failure / does the work itself
                 log.debug("warm import of %s failed: %s", m, e)
-        for c in calls:
-            mod, _, fn = c.partition(":")
-            try:
-                getattr(il.import_module(mod), fn)()
-            except Exception as e:  # noqa: BLE001 - the stage that needs it does the work itself
-                log.debug("warm call %s failed: %s", c, e)
         WARM_STATS["cpu_s"] = round(time.thread_time() - t0, 3)
         log.debug("warm imports done: %.2f s of CPU (charged to the stages that were running)", WARM_STATS["cpu_s"])
 

@@ -51,3 +51,39 @@ def test_later_imports_wait_for_the_gate():
     """)
     assert "before False" in out
     assert "after True dash False" in out
+
+
+def test_warm_plan_loads_only_what_the_stages_that_run_need():
+    from lowlight_mapper import pipeline
+    from lowlight_mapper.config import load_recipe
+
+    rec = load_recipe("synthetic_site")
+    full = pipeline.warm_plan(rec, pipeline.stage_names(pipeline.STAGES))
+    assert "torch" not in full["modules"]  # UVLE-Net runs on OpenCV's DNN module on the CPU
+    mods = full["modules"] + full["later"]
+    assert "pycolmap" in mods and "open3d" in mods and "trimesh" not in mods  # trimesh: export imports it
+    # the tracker's kernel before what refine and fuse need; the fusion's kernels after Open3D
+    assert mods.index("lowlight_mapper.track.kernels:warm") < mods.index("pycolmap") < mods.index("open3d")
+    assert mods.index("open3d") < mods.index("lowlight_mapper.fuse.kernels:warm")
+    only_refine = pipeline.warm_plan(rec, ["30_refine"])
+    names = only_refine["modules"] + only_refine["later"]
+    assert "pycolmap" in names
+    assert not any(n.startswith(("open3d", "trimesh", "lowlight_mapper.fuse", "lowlight_mapper.track")) for n in names)
+
+
+def test_calls_among_the_modules_run_before_the_gate():
+    out = _run("""
+        import sys, time
+        from lowlight_mapper import pipeline
+        pipeline.warm_imports(modules=("json", "lowlight_mapper.track.kernels:warm"), later=("open3d",))
+        t0 = time.time()
+        while "lowlight_mapper.track.kernels" not in sys.modules and time.time() - t0 < 60:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        k = sys.modules.get("lowlight_mapper.track.kernels")
+        while k is not None and not k.clear_discs.signatures and time.time() - t0 < 60:  # called, not only imported
+            time.sleep(0.05)
+        print("kernel", k is not None and len(k.clear_discs.signatures) > 0, "open3d", "open3d" in sys.modules)
+        pipeline.warm_later()
+    """)
+    assert "kernel True open3d False" in out

@@ -196,11 +196,17 @@ def predicted_overlap(intr: Intrinsics, kf_world_from_cam: np.ndarray, b: int, c
     cfw_b = invert_pose(kf_world_from_cam[b])
     zb = X @ cfw_b[2, :3] + cfw_b[2, 3]
     cfw = invert_pose(kf_world_from_cam[cand])  # (n, 4, 4)
-    pc = np.einsum("nij,pj->npi", cfw[:, :3, :3], X) + cfw[:, None, :3, 3]
-    z = pc[..., 2]
+    R, t = cfw[:, None, :3, :3], cfw[:, None, :3, 3]  # (n, 1, 3, 3), (n, 1, 3)
+
+    def row(i: int) -> np.ndarray:  # coordinate i of every point in every candidate camera, (n, p)
+        # the sums of np.einsum("nij,pj->npi", R, X) in its order, (x0 + x2) + x1 (bit for bit, tested),
+        # 5x faster than einsum's generic loop for these small shapes
+        return (R[..., i, 0] * X[:, 0] + R[..., i, 2] * X[:, 2]) + R[..., i, 1] * X[:, 1] + t[..., i]
+
+    z = row(2)
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = intr.fx * pc[..., 0] / z + intr.cx
-        v = intr.fy * pc[..., 1] / z + intr.cy
+        u = intr.fx * row(0) / z + intr.cx
+        v = intr.fy * row(1) / z + intr.cy
         ratio = z / zb[None, :]
     inside = (z > 1e-6) & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height) & (ratio > 0.4) & (ratio < 2.5)
     return inside.mean(1)
@@ -284,6 +290,57 @@ class _Prefetch:
         self.futures = {}
 
 
+class _MatchAhead:
+    """Matches a query's next candidate in a worker thread while this thread matches and verifies the current one.
+
+    Only candidates whose features are already described (in ``cache``: looking them up has no side effect,
+    unlike :func:`detect_loops`' ``feat``) and that pass the appearance gate are started; :meth:`take` hands over
+    a started match or computes it here. Matching is a pure function of the two descriptor sets (OpenCV
+    releases the GIL), so the matches, hence the loops, are the same as one after the other; a match whose
+    candidate is never reached (an accepted loop ended the query) is dropped, never stored.
+    """
+
+    def __init__(self, cache: dict, kf_frames: np.ndarray):
+        import os
+
+        self.cache, self.kf_frames = cache, kf_frames
+        self.pending: dict = {}
+        self.pool = None
+        self.used = self.started = 0
+        if (os.cpu_count() or 1) >= 2:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="loop-match")
+
+    def start(self, i: int, cand: np.ndarray, appearance: np.ndarray, ref: float, fb: _KfFeatures, b: int) -> None:
+        if self.pool is None:
+            return
+        a = int(cand[i])
+        fa = self.cache.get(int(self.kf_frames[a]))
+        if fa is None or (appearance[i] and float(fb.glob @ fa.glob) < 0.5 * ref):
+            return  # not described yet (or nothing to describe), or the gate would skip it
+        key = ("matches", int(self.kf_frames[a]), int(self.kf_frames[b]))
+        if key not in self.cache and key not in self.pending:
+            self.pending[key] = self.pool.submit(_match, fa.desc, fb.desc)
+            self.started += 1
+
+    def take(self, key: tuple, fa: _KfFeatures, fb: _KfFeatures) -> np.ndarray:
+        fut = self.pending.pop(key, None)
+        for k in [k for k in self.pending if k[2] != key[2]]:  # another query's leftovers
+            self.pending.pop(k).cancel()
+        if fut is None:
+            return _match(fa.desc, fb.desc)
+        self.used += 1
+        return fut.result()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+            log.debug("loop closure: %d of %d matchings started ahead were used", self.used, self.started)
+        self.pending = {}
+
+
 def detect_loops(
     intr: Intrinsics,
     kf_frames: np.ndarray,
@@ -352,6 +409,7 @@ def detect_loops(
             feats[k] = cache[f]
         return feats[k]
 
+    ahead_match = _MatchAhead(cache, kf_frames)
     Kcv = intr.K
     loops: list[Loop] = []
     cv2.setRNGSeed(seed)
@@ -374,7 +432,8 @@ def detect_loops(
                     fa = feat(int(cand[i]))
                     score[i] = -1.0 if fa is None else float(fb.glob @ fa.glob)
             accepted = 0
-            for i in _best_candidates(keep, score, cfg.loop_candidates):
+            best = _best_candidates(keep, score, cfg.loop_candidates).tolist()
+            for j, i in enumerate(best):
                 a = int(cand[i])
                 fa = feat(a)
                 if fa is None:
@@ -384,7 +443,9 @@ def detect_loops(
                     continue
                 key = ("matches", int(kf_frames[a]), int(kf_frames[b]))
                 if key not in cache:
-                    cache[key] = _match(fa.desc, fb.desc)
+                    if j + 1 < len(best):
+                        ahead_match.start(best[j + 1], cand, appearance, ref, fb, b)
+                    cache[key] = ahead_match.take(key, fa, fb)
                 verified += 1
                 loop = _verify(intr, Kcv, a, b, fa, fb, depth_at, cfg, similarity, cache[key])
                 if loop is not None:
@@ -396,6 +457,7 @@ def detect_loops(
                 skip_until = b + cfg.loop_query_skip
     finally:
         ahead.close()
+        ahead_match.close()
     n_desc = sum(x is not None for x in feats.values())
     log.info("loop closure: %d verified loops among %d keyframes (%d candidate pairs near in pose, %d keyframes "
              "described, %d pairs matched)", len(loops), K, n_pairs, n_desc, verified)

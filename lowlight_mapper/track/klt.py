@@ -98,6 +98,21 @@ def _detect_pool():
     return _POOL
 
 
+_STAMPER: list = []
+
+
+def _disc_stamper():
+    """``(clear_discs, disc_runs)`` of :mod:`.kernels`, or None without numba (loaded once per process)."""
+    if not _STAMPER:
+        try:
+            from .kernels import clear_discs, disc_runs
+        except ImportError:
+            _STAMPER.append(None)
+        else:
+            _STAMPER.append((clear_discs, disc_runs))
+    return _STAMPER[0]
+
+
 class KLTFrontEnd:
     """Shi-Tomasi corners tracked by pyramidal LK with a forward-backward check."""
 
@@ -190,12 +205,18 @@ class KLTFrontEnd:
         mask = np.zeros((h, w), np.uint8)
         mask[b:h - b, b:w - b] = 255
         r = int(self.cfg.min_distance)
-        # one cv2.circle per track (int(x): towards zero): 0.5 ms CPU for 200 tracks against 1.5 ms for
-        # stamping precomputed disc offsets with numpy fancy indexing (same pixels; session 5)
+        # the disc cv2.circle draws around each track (int(x): towards zero), stamped by one compiled call
+        # (track/kernels.py: the same pixels, ~20 us for 200 tracks); without numba one cv2.circle per
+        # track (~0.5 ms; numpy fancy indexing was 1.5 ms, session 5)
         c = np.asarray(live_uv, np.float64).reshape(-1, 2)
         c = c[np.isfinite(c).all(axis=1)].astype(np.int64)
         # centres far outside draw nothing either way: clipped there, they stay within cv2's int range
         c = np.clip(c, -r - 1, [w + r, h + r])
+        stamp = _disc_stamper()
+        if stamp is not None:
+            clear, runs = stamp
+            clear(mask, np.ascontiguousarray(c), runs(r))
+            return mask
         for x, y in c.tolist():
             cv2.circle(mask, (x, y), r, 0, -1)
         return mask

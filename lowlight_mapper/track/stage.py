@@ -169,7 +169,10 @@ def plot_stats(results: list[FrameResult], path: Path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     idx = np.array([r.index for r in results])
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    # fixed margins instead of tight_layout (which lays the figure out by drawing it once more: a third of
+    # the plot's 0.25 s, inside the mapping time)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True,
+                             gridspec_kw=dict(left=0.12, right=0.98, top=0.95, bottom=0.07, hspace=0.12))
     ax = axes[0]
     ax.plot(idx, [r.corners for r in results], label="corners", lw=1)
     ax.plot(idx, [r.tracked for r in results], label="tracked", lw=1)
@@ -191,7 +194,6 @@ def plot_stats(results: list[FrameResult], path: Path, title: str = "") -> None:
     ax.set_yticks(list(codes.values()), list(codes.keys()))
     ax.set_xlabel("frame")
     ax.legend(loc="upper right", fontsize=8, ncol=4)
-    fig.tight_layout()
     tmp = _tmp(path).with_suffix(".png")
     fig.savefig(tmp, dpi=90)
     plt.close(fig)
