@@ -193,7 +193,7 @@ def _track(ctx: StageContext, out: Path) -> dict | None:
     frames = ctx.live.get("10_enhance")  # enhance is still writing them (overlapped), else the complete store
     if frames is None:
         frames = _frames(ctx)
-    return fn(ctx.recipe.track, ctx.seq, frames, out)
+    return fn(ctx.recipe.track, ctx.seq, frames, out, plot_default=False)  # report.html has the tracking plot
 
 
 def _refine(ctx: StageContext, out: Path) -> dict | None:
@@ -693,17 +693,18 @@ def passive_openmp() -> None:
 
 
 #: what the stages import (``module``) or load (``module:function``, called), in the order they need it:
-#: enhance torch (only where UVLE-Net runs on it), track cv2, its compiled kernel and matplotlib (stats.png),
-#: refine scipy and pycolmap, fuse Open3D and its compiled kernels (~0.3 s from numba's cache, ~7 s of CPU
-#: to compile on the first run after an install). All of it is loaded while enhance runs (session 7: with
-#: UVLE-Net on OpenCV's DNN module enhance leaves ~0.7 core-seconds idle; loaded later, beside track, the
-#: same imports held up its first ~25 frames by ~0.5 s). trimesh (export only) is left to the export stage.
-WARM_MODULES = ("torch", "cv2", "lowlight_mapper.track.kernels:warm", "matplotlib.pyplot", "scipy.sparse.csgraph",
-                "scipy.optimize", "pycolmap", "open3d", "lowlight_mapper.fuse.kernels:warm")
+#: enhance torch (only where UVLE-Net runs on it), track cv2 and its compiled kernel, refine scipy and
+#: pycolmap, fuse Open3D and its compiled kernels (~0.3 s from numba's cache, ~7 s of CPU to compile on
+#: the first run after an install). All of it is loaded while enhance runs (session 7: with UVLE-Net on
+#: OpenCV's DNN module enhance leaves ~0.7 core-seconds idle; loaded beside track, the same imports held
+#: up its first ~25 frames by ~0.5 s). matplotlib and trimesh (report and export only; a pipeline run's
+#: track stage leaves its plot to the report) are left to those stages.
+WARM_MODULES = ("torch", "cv2", "lowlight_mapper.track.kernels:warm", "scipy.sparse.csgraph", "scipy.optimize",
+                "pycolmap", "open3d", "lowlight_mapper.fuse.kernels:warm")
 #: held back until :func:`warm_later` (the pipeline calls it once enhance is done); none by default
 WARM_LATER: tuple[str, ...] = ()
 #: the stage that needs each warm module / call first (the plan keeps only those of stages that run)
-WARM_NEEDED_BY = {"torch": "10_enhance", "cv2": "20_track", "matplotlib.pyplot": "20_track",
+WARM_NEEDED_BY = {"torch": "10_enhance", "cv2": "20_track", "matplotlib.pyplot": "50_export",
                   "lowlight_mapper.track.kernels:warm": "20_track",
                   "scipy.sparse.csgraph": "30_refine", "scipy.optimize": "30_refine", "pycolmap": "30_refine",
                   "open3d": "40_fuse", "lowlight_mapper.fuse.kernels:warm": "40_fuse", "trimesh": "50_export"}
@@ -824,7 +825,7 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
 
         t0 = time.thread_time()
 
-        if "matplotlib" not in sys.modules:
+        if "matplotlib" not in sys.modules and any(m.startswith("matplotlib") for m in modules + later):
             try:
                 import matplotlib
 

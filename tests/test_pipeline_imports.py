@@ -80,10 +80,13 @@ def test_calls_among_the_modules_run_before_the_gate():
         while "lowlight_mapper.track.kernels" not in sys.modules and time.time() - t0 < 60:
             time.sleep(0.05)
         time.sleep(0.2)
-        k = sys.modules.get("lowlight_mapper.track.kernels")
-        while k is not None and not k.clear_discs.signatures and time.time() - t0 < 60:  # called, not only imported
+        def compiled():  # called, not only imported (the module may still be half-initialised here)
+            fn = getattr(sys.modules.get("lowlight_mapper.track.kernels"), "clear_discs", None)
+            return fn is not None and len(fn.signatures) > 0
+
+        while not compiled() and time.time() - t0 < 60:
             time.sleep(0.05)
-        print("kernel", k is not None and len(k.clear_discs.signatures) > 0, "open3d", "open3d" in sys.modules)
+        print("kernel", compiled(), "open3d", "open3d" in sys.modules)
         pipeline.warm_later()
     """)
     assert "kernel True open3d False" in out

@@ -352,8 +352,9 @@ def tracking_section(root: Path) -> str:
         return _note("no 20_track/frames.csv")
     c = _read_csv(f)
     idx = _num(c.get("index", []))
-    fig = _figure(9, 3.6)
-    gs = fig.add_gridspec(2, 1, height_ratios=[5, 1], hspace=0.05)
+    has_ms = "ms" in c
+    fig = _figure(9, 4.6 if has_ms else 3.6)
+    gs = fig.add_gridspec(3 if has_ms else 2, 1, height_ratios=[5, 2, 1] if has_ms else [5, 1], hspace=0.08)
     ax = fig.add_subplot(gs[0])
     for name, col in (("corners", "#90a4ae"), ("tracked", "#1e88e5"), ("inliers", "#43a047")):
         if name in c:
@@ -365,7 +366,13 @@ def tracking_section(root: Path) -> str:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=4, loc="upper right")
     ax.tick_params(labelbottom=False)
-    bx = fig.add_subplot(gs[1], sharex=ax)
+    if has_ms:  # the tracker's time per frame (the pipeline's track stage draws no stats.png of its own)
+        mx = fig.add_subplot(gs[1], sharex=ax)
+        mx.plot(idx, _num(c["ms"]), lw=0.8, color="#8e24aa")
+        mx.set_ylabel("ms / frame")
+        mx.grid(alpha=0.3)
+        mx.tick_params(labelbottom=False)
+    bx = fig.add_subplot(gs[-1], sharex=ax)
     st = c.get("status", [])
     for s, col in STATUS_COLOURS.items():
         m = np.array([x == s for x in st])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 FRONTENDS = ("klt", "klt-lowq", "orb")
 MODES = ("auto", "rgbd", "mono")
@@ -64,7 +65,9 @@ class TrackConfig:
     mono_init_parallax_px: float = 25.0  # monocular: median parallax needed for the two-view start
     mono_min_init_points: int = 60  # monocular: triangulated points needed to accept the start
     mono_min_angle_deg: float = 2.0  # monocular: minimum triangulation angle of a new point
-    stats_plot: bool = True  # write stats.png
+    # write stats.png: null (default) = the `track` command writes it, a pipeline run does not (its report.html
+    # has the same plot; matplotlib then stays out of the mapping time: ~0.5 s of CPU); true / false: always / never
+    stats_plot: Optional[bool] = None
     seed: int = 0  # RANSAC seed
 
     @property

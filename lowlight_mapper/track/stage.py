@@ -253,12 +253,14 @@ def write_outputs(tracker: TrackerBase, results: list[FrameResult], intrinsics: 
     return summary
 
 
-def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_track", enhancer=None) -> dict:
+def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_track", enhancer=None,
+                plot_default: bool = True) -> dict:
     """Track ``seq`` (grey from ``frames`` when given) and write the stage files into ``out_dir``.
 
     ``frames``: a FrameStore of enhanced frames (the enhance stage's output) or None (the
     recording's grey). ``enhancer``: alternatively an ``enhance.api.Enhancer`` applied on the fly
-    (the ``track`` command's ``--enhance``).
+    (the ``track`` command's ``--enhance``). ``plot_default``: whether to write ``stats.png`` when
+    ``cfg.stats_plot`` is null (the pipeline passes False: its report draws the same plot).
     """
     out_dir = Path(out_dir)
     if len(seq) == 0:
@@ -276,7 +278,8 @@ def track_stage(cfg: TrackConfig, seq, frames=None, out_dir: str | Path = "20_tr
            else sequence_frames(seq, frames, use_depth))
     results = run_tracker(tracker, src, total=len(seq), desc=f"track {mode}")
     wall = time.perf_counter() - t0
-    summary = write_outputs(tracker, results, intr, out_dir, plot=cfg.stats_plot)
+    summary = write_outputs(tracker, results, intr, out_dir,
+                            plot=plot_default if cfg.stats_plot is None else bool(cfg.stats_plot))
     summary["wall_s"] = round(wall, 3)
     log.info("track: %d frames, %d tracked, %d relocalised, %d lost, %d segment(s), %d keyframes, %.1f ms/frame (VO)",
              summary["frames"], summary["tracked"], summary["relocalised"], summary["lost"], summary["segments"],
