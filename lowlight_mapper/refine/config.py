@@ -86,6 +86,22 @@ class RefineConfig:
     depth_graph_max_change_deg: float = 3.0
     depth_graph_loop_preference: float = 1.0  # Open3D's preference_loop_closure for the uncertain edges (line process)
     depth_graph_tolerance: float = 0.0  # held-out keyframe pairs may be at most this much (relative) less consistent
+    # ---- fewer keyframes in the BA (opt-in: a little accuracy for speed; docs/notes/refine.md, session 7) ------
+    # The VO's keyframes and tracks stay as they are; keyframes left out get refined poses as non-keyframes do
+    # (re-anchored to the kept keyframes around them), trajectory.tum still has every frame, sparse/ fewer images.
+    ba_keyframes: str = "all"  # all: every VO keyframe | stride: every ba_keyframe_stride-th | parallax: a new kept
+    # keyframe where the tracks shared with the last kept one moved ba_keyframe_parallax_px (median) or fewer than
+    # ba_keyframe_min_shared of them remain (each segment's first and last keyframe are always kept)
+    ba_keyframe_stride: int = 2  # stride: keep keyframe 0, n, 2n, ... of each segment
+    ba_keyframe_parallax_px: float = 50.0  # parallax: the kept keyframe before the one whose shared tracks moved further
+    # (the demo's VO keyframes are ~20 px apart: 50 keeps ~every 2nd, 40 three in four; the kitchens' 47 of 51)
+    ba_keyframe_min_shared: float = 0.5  # parallax: ... or that shares fewer than this share of the last kept one's tracks
+    ba_max_tracks_per_keyframe: int = 0  # > 0: tracks in the BA chosen longest first until each keyframe sees this
+    # many (whole tracks kept or dropped; the safeguard's held-out tracks always stay); 0: every track (demo: 100 ->
+    # refine CPU -27 %, same ATE; 70: the safeguard keeps the VO; fewer keyframes save more)
+    ba_keyframe_scale_loops: bool = False  # loop_min_gap_keyframes / loop_query_stride / loop_query_skip count
+    # keyframes: true scales them by kept / all (the loop search then queries as many frames as with every keyframe;
+    # demo: 7 -> 15 loops, +1 CPU-s, ATE within the seeds' spread); false: the same counts over the kept keyframes
     # ---- segments ----------------------------------------------------------------------------
     incremental: str = "auto"  # auto (when VO has several segments) | always | never
     incremental_min_matches: int = 15  # keyframe pairs with fewer shared tracks are not written
@@ -138,5 +154,14 @@ class RefineConfig:
                              "max_depth_m > depth_min_m")
         if self.depth_graph not in ("never", "auto", "always"):
             raise ValueError(f"depth_graph must be never | auto | always, got {self.depth_graph!r}")
+        if self.ba_keyframes not in ("all", "stride", "parallax"):
+            raise ValueError(f"ba_keyframes must be all | stride | parallax, got {self.ba_keyframes!r}")
+        if self.ba_max_tracks_per_keyframe < 0:
+            raise ValueError(f"ba_max_tracks_per_keyframe must be >= 0 (0: every track), got "
+                             f"{self.ba_max_tracks_per_keyframe}")
+        if (self.ba_keyframe_stride < 1 or not self.ba_keyframe_parallax_px > 0
+                or not 0 <= self.ba_keyframe_min_shared <= 1):
+            raise ValueError("ba_keyframe_stride >= 1, ba_keyframe_parallax_px > 0 and ba_keyframe_min_shared in [0, 1] "
+                             "needed")
         if self.loop_min_gap_keyframes < 2 or self.loop_min_inliers < 8 or self.loop_candidates < 1:
             raise ValueError("loop_min_gap_keyframes >= 2, loop_min_inliers >= 8, loop_candidates >= 1 needed")

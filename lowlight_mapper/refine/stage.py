@@ -3,6 +3,9 @@
 Steps (each logged and counted in ``stats.json``):
 
 1. load the track folder (:mod:`.trackdir`);
+1b. opt-in (``ba_keyframes`` stride | parallax, ``ba_max_tracks_per_keyframe``): only a subset of the keyframes /
+   tracks goes on (:func:`ba_keyframe_mask`, :func:`ba_track_mask`); the keyframes left out are posed in step 5 as
+   non-keyframes are;
 2. several VO segments (or ``incremental: always``): merge them into one frame
    (:mod:`.incremental`: loop matches across segments place a segment rigidly; pycolmap's
    incremental mapper on a database of KLT + loop matches for what loops do not connect);
@@ -341,6 +344,26 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
                    "observations_in": int(len(data.obs_kf)), "tracks_in": int(len(np.unique(data.obs_track))),
                    "segments_in": int(len(data.segments)), "loops_found": 0, "segments_merged": 0}
     timings: dict = {}
+    if cfg.ba_keyframes != "all":  # ---- 1b. fewer keyframes in the BA (opt-in) ----------------------------
+        t = time.perf_counter()
+        keep = ba_keyframe_mask(cfg, data)
+        data = data.subset_keyframes(keep)
+        cfg, stats["ba_keyframes"] = _scaled_loop_config(cfg, K, data.num_keyframes)
+        stats["ba_keyframes"].update(mode=cfg.ba_keyframes, kept=data.num_keyframes, observations=len(data.obs_kf))
+        log.info("refine: %d of %d keyframes bundle-adjusted (ba_keyframes: %s), %d of %d observations; the others "
+                 "are re-anchored as non-keyframes", data.num_keyframes, K, cfg.ba_keyframes, len(data.obs_kf),
+                 stats["observations_in"])
+        K = data.num_keyframes
+        timings["ba_keyframes_s"] = round(time.perf_counter() - t, 3)
+    if cfg.ba_max_tracks_per_keyframe > 0:
+        t = time.perf_counter()
+        n0 = len(data.obs_kf)
+        data = _subset_tracks(data, ba_track_mask(cfg, data))
+        stats["ba_tracks"] = {"max_per_keyframe": cfg.ba_max_tracks_per_keyframe, "observations": len(data.obs_kf),
+                              "tracks": int(len(np.unique(data.obs_track)))}
+        log.info("refine: %d of %d observations in the BA (ba_max_tracks_per_keyframe %d)", len(data.obs_kf), n0,
+                 cfg.ba_max_tracks_per_keyframe)
+        timings["ba_tracks_s"] = round(time.perf_counter() - t, 3)
     kf_poses = data.kf_world_from_cam.copy()
     depth_loader = _depth_loader(seq, data, depth_only=frames is not None)
     clouds: dict = {}  # keyframe -> the depth step's pixels, kept whenever a keyframe's depth is read (loops read some)
@@ -472,24 +495,127 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     _write_model(model_out, out_dir)
     traj.write_tum(out_dir / "trajectory.tum", header="refined by lowlight-mapper refine (pycolmap bundle adjustment)")
     lines = ["# kf_a kf_b frame_a frame_b inliers similarity  (keyframe indices into tracks.npz)"]
+    kf_index = data.extra.get("kf_index")  # ba_keyframes: the kept keyframes' indices into tracks.npz
     for lp in loops_all:
-        lines.append(f"{lp.kf_a} {lp.kf_b} {int(data.kf_frames[lp.kf_a])} {int(data.kf_frames[lp.kf_b])} "
+        a, b = (lp.kf_a, lp.kf_b) if kf_index is None else (int(kf_index[lp.kf_a]), int(kf_index[lp.kf_b]))
+        lines.append(f"{a} {b} {int(data.kf_frames[lp.kf_a])} {int(data.kf_frames[lp.kf_b])} "
                      f"{lp.inliers} {lp.similarity:.4f}")
     _write_text(out_dir / "loops.txt", "\n".join(lines) + "\n")
     stats["frames_out"] = len(traj)
     timings["total_s"] = round(time.perf_counter() - t0, 3)
     stats["time"] = timings
     _write_text(out_dir / "stats.json", json.dumps(stats, indent=2, default=_json) + "\n")
-    log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, safeguard %s, %.1f s", K,
-             stats["points"], stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"],
+    log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, safeguard %s, %.1f s",
+             stats["keyframes"], stats["points"], stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"],
              stats.get("safeguard", {}).get("decision", "off"), timings["total_s"])
-    return {"keyframes": K, "frames": len(traj), "points": stats["points"], "loops_found": stats["loops_found"],
-            "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
-            "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
-            "safeguard": stats.get("safeguard", {}).get("decision", "off"),
-            "depth_graph": stats.get("depth_graph", {}).get("decision", "not run"),
-            "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
-                      "loops.txt", "stats.json"]}
+    out = {"keyframes": stats["keyframes"], "frames": len(traj), "points": stats["points"],
+           "loops_found": stats["loops_found"],
+           "segments_merged": stats["segments_merged"], "reproj_before_px": stats["reproj_before_px"],
+           "reproj_after_px": stats["reproj_after_px"], "seconds": timings["total_s"],
+           "safeguard": stats.get("safeguard", {}).get("decision", "off"),
+           "depth_graph": stats.get("depth_graph", {}).get("decision", "not run"),
+           "files": ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply", "trajectory.tum",
+                     "loops.txt", "stats.json"]}
+    if "ba_keyframes" in stats:
+        out["ba_keyframes"] = stats["ba_keyframes"]["kept"]
+    return out
+
+
+def ba_keyframe_mask(cfg: RefineConfig, data: TrackData) -> np.ndarray:
+    """(K,) bool: the keyframes ``cfg.ba_keyframes`` keeps in the bundle adjustment (all for ``all``).
+
+    Per VO segment, its first and last keyframe always. ``stride``: every ``ba_keyframe_stride``-th. ``parallax``:
+    walking the segment, the candidate keyframe ``j`` is compared with the last kept one over the tracks both see;
+    when ``j`` shares fewer than ``ba_keyframe_min_shared`` of the kept one's tracks or their median displacement
+    exceeds ``ba_keyframe_parallax_px``, keyframe ``j - 1`` is kept (so kept neighbours stay within the limits;
+    ``j`` itself when ``j - 1`` is the kept one)."""
+    K = data.num_keyframes
+    keep = np.zeros(K, bool)
+    if cfg.ba_keyframes == "all":
+        keep[:] = True
+        return keep
+    order = np.argsort(data.obs_kf, kind="stable")
+    bounds = np.searchsorted(data.obs_kf[order], np.arange(K + 1))
+
+    def tracks(k: int):
+        m = order[bounds[k]:bounds[k + 1]]
+        t = data.obs_track[m]
+        u, first = np.unique(t, return_index=True)  # a track once per keyframe
+        return u, data.obs_uv[m[first]]
+
+    for seg in np.unique(data.kf_segment):
+        ks = np.nonzero(data.kf_segment == seg)[0]
+        keep[ks[0]] = keep[ks[-1]] = True
+        if cfg.ba_keyframes == "stride":
+            keep[ks[::cfg.ba_keyframe_stride]] = True
+            continue
+        last = int(ks[0])
+        t_last, uv_last = tracks(last)
+        j_i = 1
+        while j_i < len(ks):
+            j = int(ks[j_i])
+            t_j, uv_j = tracks(j)
+            common, ia, ib = np.intersect1d(t_last, t_j, assume_unique=True, return_indices=True)
+            share = len(common) / max(len(t_last), 1)
+            moved = float(np.median(np.linalg.norm(uv_j[ib] - uv_last[ia], axis=1))) if len(common) else np.inf
+            if share < cfg.ba_keyframe_min_shared or moved > cfg.ba_keyframe_parallax_px:
+                prev = int(ks[j_i - 1])
+                new = j if prev == last else prev
+                keep[new] = True
+                last = new
+                t_last, uv_last = tracks(last)
+                if new == prev:
+                    continue  # compare j again with the keyframe just kept
+            j_i += 1
+    return keep
+
+
+def ba_track_mask(cfg: RefineConfig, data: TrackData) -> np.ndarray:
+    """(M,) bool over the observations: the tracks ``ba_max_tracks_per_keyframe`` keeps (all when 0). Longest tracks
+    first (ties: lower id); a track is kept while one of its keyframes has fewer kept tracks than the limit; the
+    safeguard's held-out tracks always stay (it judges on the same tracks as without the limit)."""
+    n = cfg.ba_max_tracks_per_keyframe
+    if n <= 0 or len(data.obs_kf) == 0:
+        return np.ones(len(data.obs_kf), bool)
+    tid, inv = np.unique(data.obs_track, return_inverse=True)
+    length = np.bincount(inv, minlength=len(tid))
+    order = np.lexsort((tid, -length))
+    by_track = np.argsort(inv, kind="stable")
+    bounds = np.searchsorted(inv[by_track], np.arange(len(tid) + 1))
+    count = np.zeros(data.num_keyframes, np.int64)
+    keep_t = np.zeros(len(tid), bool)
+    held = holdout_mask(tid, cfg.holdout_fraction) if cfg.safeguard else np.zeros(len(tid), bool)
+    keep_t |= held
+    for i in order:
+        if held[i]:
+            continue
+        kfs = data.obs_kf[by_track[bounds[i]:bounds[i + 1]]]
+        if np.any(count[kfs] < n):
+            keep_t[i] = True
+            count[kfs] += 1
+    return keep_t[inv]
+
+
+def _subset_tracks(data: TrackData, keep: np.ndarray) -> TrackData:
+    from dataclasses import replace
+
+    return replace(data, obs_kf=data.obs_kf[keep], obs_track=data.obs_track[keep], obs_uv=data.obs_uv[keep],
+                   obs_depth_m=data.obs_depth_m[keep])
+
+
+def _scaled_loop_config(cfg: RefineConfig, k_all: int, k_kept: int) -> tuple[RefineConfig, dict]:
+    """``cfg`` with the loop search's keyframe counts scaled by ``k_kept / k_all`` (``ba_keyframe_scale_loops``),
+    and the values used."""
+    from dataclasses import replace
+
+    names = ("loop_min_gap_keyframes", "loop_query_stride", "loop_query_skip")
+    if not cfg.ba_keyframe_scale_loops or k_kept >= k_all:
+        return cfg, {n: getattr(cfg, n) for n in names}
+    r = k_kept / k_all
+    new = replace(cfg, loop_min_gap_keyframes=max(2, int(round(cfg.loop_min_gap_keyframes * r))),
+                  loop_query_stride=max(1, int(round(cfg.loop_query_stride * r))),
+                  loop_query_skip=max(0, int(round(cfg.loop_query_skip * r))))
+    return new, {n: getattr(new, n) for n in names}
 
 
 def _cloud_keeping_loader(depth_loader, data: TrackData, cfg: RefineConfig, kept: dict):

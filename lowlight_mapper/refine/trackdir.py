@@ -8,7 +8,7 @@ raises :class:`~lowlight_mapper.errors.InputError` naming the file and the probl
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +64,22 @@ class TrackData:
     @property
     def segments(self) -> np.ndarray:
         return np.unique(self.kf_segment)
+
+    def subset_keyframes(self, keep: np.ndarray) -> "TrackData":
+        """The same track folder with only the keyframes where ``keep`` (K,) bool is true and their observations;
+        frames and the VO trajectory are untouched. ``extra["kf_index"]``: the kept keyframes' indices here."""
+        keep = np.asarray(keep, bool)
+        if keep.shape != (self.num_keyframes,):
+            raise ValueError(f"keep must have one entry per keyframe ({self.num_keyframes}), got {keep.shape}")
+        idx = np.nonzero(keep)[0]
+        remap = np.full(self.num_keyframes, -1, np.int64)
+        remap[idx] = np.arange(len(idx))
+        o = keep[self.obs_kf]
+        base = self.extra.get("kf_index")
+        return replace(self, kf_frames=self.kf_frames[idx], kf_segment=self.kf_segment[idx],
+                       kf_world_from_cam=self.kf_world_from_cam[idx], obs_kf=remap[self.obs_kf[o]],
+                       obs_track=self.obs_track[o], obs_uv=self.obs_uv[o], obs_depth_m=self.obs_depth_m[o],
+                       extra=dict(self.extra, kf_index=idx if base is None else np.asarray(base)[idx]))
 
     def frame_pose_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(frame indices, timestamps, VO poses) of the frames that have a pose, matched via timestamps."""
