@@ -36,7 +36,20 @@ def stamp(command: str | None = None) -> dict:
 
 
 def peak_rss_mib() -> float:
-    """Peak resident memory of this process so far, MiB (Linux ru_maxrss is KiB)."""
+    """Peak resident memory of this process so far, MiB.
+
+    Linux: ``VmHWM`` of ``/proc/self/status`` (the high-water mark of this process's own memory map,
+    new at ``exec``). ``ru_maxrss`` survives ``fork`` + ``exec``, so a benchmark child started from a
+    600 MiB parent reported at least 600 MiB whatever it used (session 7); it stays the fallback elsewhere
+    (KiB on Linux).
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 

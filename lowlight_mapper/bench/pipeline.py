@@ -12,7 +12,7 @@ Sequences (each skipped with a note when its data or generator is missing):
   only the times are meaningful (no ATE is reported).
 
 Systems, all in the same invocation, each run in its own child process (``python -m
-lowlight_mapper.bench.pipeline SPEC``) so that its peak resident memory (``ru_maxrss``) is its own:
+lowlight_mapper.bench.pipeline SPEC``) so that its peak resident memory (``VmHWM``: ``ru_maxrss`` would keep the parent's) is its own:
 
 * ``ours (ENHANCER)``: :func:`lowlight_mapper.pipeline.run_pipeline` with ``enhance.method`` set to
   UVLE-Net at full resolution (``uvle-full``), its fast path (``uvle-fast``, what the recipes' ``uvle``
