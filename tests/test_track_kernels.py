@@ -49,3 +49,24 @@ def test_front_end_mask_is_the_circle_mask():
     ref = _circles((480, 640), uv[keep].astype(np.float64).astype(np.int64), int(cfg.min_distance), cfg.border_px)
     assert np.array_equal(got, ref)
     assert 0 < (got == 255).sum() < 0.9 * (440 * 600)  # discs cleared inside the border
+
+
+def test_mask_without_the_kernel_is_the_same(monkeypatch):
+    cfg = TrackConfig()
+    uv = np.random.default_rng(3).uniform([-30, -30], [670, 510], size=(150, 2)).astype(np.float32)
+    with_kernel = klt.KLTFrontEnd(cfg).detection_mask((480, 640), uv)
+    monkeypatch.setattr(klt, "_STAMPER", [None])  # as without numba: one cv2.circle per track
+    assert np.array_equal(klt.KLTFrontEnd(cfg).detection_mask((480, 640), uv), with_kernel)
+
+
+def test_the_tracker_does_not_import_numba_itself():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from lowlight_mapper.track import klt; from lowlight_mapper.track.config import "
+            "TrackConfig; m = klt.KLTFrontEnd(TrackConfig()).detection_mask((480, 640), np.full((5, 2), 100.0)); "
+            "print('numba' in sys.modules, int((m == 0).sum()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    loaded, zeros = out.stdout.split()
+    assert loaded == "False" and int(zeros) > 0

@@ -102,8 +102,15 @@ _STAMPER: list = []
 
 
 def _disc_stamper():
-    """``(clear_discs, disc_runs)`` of :mod:`.kernels`, or None without numba (loaded once per process)."""
+    """``(clear_discs, disc_runs)`` of :mod:`.kernels`, or None: without numba, and while this process has not
+    loaded numba (importing it, ~0.3 s, costs more than a few hundred frames of cv2.circle calls; the pipeline's
+    warm thread loads the kernel while enhance runs, and the tracker takes it up from the next frame on: both
+    give the same mask)."""
     if not _STAMPER:
+        import sys
+
+        if "numba" not in sys.modules and __package__ + ".kernels" not in sys.modules:
+            return None
         try:
             from .kernels import clear_discs, disc_runs
         except ImportError:
