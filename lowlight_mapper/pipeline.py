@@ -516,7 +516,7 @@ def run_pipeline(
                 if st.name in joined:
                     continue
                 if not dry_run and st.name not in EARLY_STAGES:
-                    warm_later()  # enhance is over: track and refine leave a core idle now and then
+                    warm_later()  # enhance is over: WARM_LATER (if any) may load now
                 why = st.applies(ctx) if st.applies else None
                 if why:
                     log.info("stage %s: not applicable (%s)", st.name, why)
@@ -582,8 +582,8 @@ def run_pipeline(
     return summary
 
 
-#: the stages during which the warm-import thread holds back :data:`WARM_LATER` (enhance keeps both
-#: cores busy; when it overlaps track, the later imports start as soon as enhance is done)
+#: the stages during which the warm-import thread holds back :data:`WARM_LATER` (empty by default since
+#: session 7; when enhance overlaps track, the later imports start as soon as enhance is done)
 EARLY_STAGES = ("00_read", "10_enhance")
 
 
