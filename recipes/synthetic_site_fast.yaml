@@ -7,6 +7,8 @@ reader:
   format: bag            # lowlight-mapper synth writes RealSense bags
 refine:
   ba_keyframes: parallax # bundle-adjust a keyframe where the shared tracks moved 50 px since the last kept one
+  loop_query_stride: 2   # half the keyframes: query every 2nd of them for revisits (the default 4 is for all of them;
+                         # with 4 here the demo's five-seed median ATE was 0.67 cm instead of 0.61)
 fuse:
   depth_max: 4.0         # the renderer's D435 range (the default, stated: the F-score depends on it)
 evaluate:

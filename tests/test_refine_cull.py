@@ -71,12 +71,14 @@ def test_stride_two_halves_the_model_and_poses_every_frame(loop):
     rows = [ln.split() for ln in (out / "loops.txt").read_text().splitlines() if ln and not ln.startswith("#")]
     assert len(rows) == res["loops_found"] >= 3
     for a, b, fa, fb, *_ in rows:
-        assert kf[int(a)] == int(fa) and kf[int(b)] == int(fb) and int(a) % 2 == 0 and int(b) % 2 == 0
+        kept = {k for k in range(len(kf)) if k % 2 == 0} | {len(kf) - 1}  # every 2nd, and the last always
+        assert kf[int(a)] == int(fa) and kf[int(b)] == int(fb) and int(a) in kept and int(b) in kept
     # measured (session 7): default 0.820 cm, stride 2 1.011 cm, VO 6.6 cm
     vo = 100 * ate(syn.data.trajectory, syn.groundtruth, align="sim3", max_dt=1e-3).rmse
     assert _ate_cm(out, syn) < 1.3 and _ate_cm(root / "default", syn) < 1.0 and vo > 5.0
     st = json.loads((out / "stats.json").read_text())
-    assert st["ba_keyframes"]["loop_min_gap_keyframes"] == 8 and st["ba_keyframes"]["loop_query_stride"] == 1
+    scaled = max(1, round(RefineConfig().loop_query_stride * 31 / 60))  # the loop search's counts scaled by kept / all
+    assert st["ba_keyframes"]["loop_min_gap_keyframes"] == 8 and st["ba_keyframes"]["loop_query_stride"] == scaled
     assert st["safeguard"]["decision"] == "accepted"
 
 

@@ -39,7 +39,11 @@ class RefineConfig:
     loop_drift_fraction: float = 0.05  # ... plus this share of the path walked between them (VO drift)
     loop_max_view_angle_deg: float = 70.0  # candidates' optical axes at most this far apart
     loop_min_overlap: float = 0.3  # share of the query's points the current poses put in the candidate's view
-    loop_query_stride: int = 2  # query every n-th keyframe only (neighbours see the same; demo: 18 -> 12 loops, same ATE, -11 % CPU)
+    # query every n-th keyframe only for revisits within a VO segment (neighbours see the same; session 5: 1 -> 2,
+    # demo 18 -> 12 loops, same ATE; session 7: 2 -> 4, demo 5 track seeds median 0.62 -> 0.60 cm, worst 0.94 ->
+    # 0.72, kitchens identical, refine CPU -11..-23 %)
+    loop_query_stride: int = 4
+    loop_query_stride_segments: int = 2  # ... and every n-th for candidates in other segments (segment merging)
     loop_query_skip: int = 2  # after a loop is accepted at keyframe b, keyframes b+1..b+this are not queried (repeats)
     loop_max_per_keyframe: int = 2  # loops accepted per query keyframe
     loop_pnp_threshold_px: float = 3.0  # RANSAC threshold of the PnP / essential check
@@ -99,7 +103,7 @@ class RefineConfig:
     ba_max_tracks_per_keyframe: int = 0  # > 0: tracks in the BA chosen longest first until each keyframe sees this
     # many (whole tracks kept or dropped; the safeguard's held-out tracks always stay); 0: every track (demo: 100 ->
     # refine CPU -27 %, same ATE; 70: the safeguard keeps the VO; fewer keyframes save more)
-    ba_keyframe_scale_loops: bool = False  # loop_min_gap_keyframes / loop_query_stride / loop_query_skip count
+    ba_keyframe_scale_loops: bool = False  # loop_min_gap_keyframes / loop_query_stride(_segments) / loop_query_skip count
     # keyframes: true scales them by kept / all (the loop search then queries as many frames as with every keyframe;
     # demo: 7 -> 15 loops, +1 CPU-s, ATE within the seeds' spread); false: the same counts over the kept keyframes
     # ---- segments ----------------------------------------------------------------------------
@@ -123,8 +127,9 @@ class RefineConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.depth_min_m < self.depth_max_m:
             raise ValueError(f"need 0 <= depth_min_m < depth_max_m, got {self.depth_min_m}, {self.depth_max_m}")
-        if self.loop_query_stride < 1:
-            raise ValueError(f"loop_query_stride must be >= 1, got {self.loop_query_stride}")
+        if self.loop_query_stride < 1 or self.loop_query_stride_segments < 1:
+            raise ValueError(f"loop_query_stride and loop_query_stride_segments must be >= 1, got "
+                             f"{self.loop_query_stride} / {self.loop_query_stride_segments}")
         if self.loop_query_skip < 0 or not 0 <= self.loop_min_overlap <= 1:
             raise ValueError("loop_query_skip must be >= 0 and loop_min_overlap in [0, 1]")
         if not 0 <= self.holdout_fraction < 0.5 or self.holdout_tolerance < 0 or not self.max_step_change_sigmas > 0:

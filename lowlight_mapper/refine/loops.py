@@ -377,8 +377,15 @@ def detect_loops(
     plan: list[tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for b in range(K):
         cand = cand_of[b]
-        if len(cand) == 0 or b % cfg.loop_query_stride:
+        # revisits within a segment are queried every loop_query_stride-th keyframe, other segments (what
+        # segment merging needs) every loop_query_stride_segments-th
+        on_same, on_other = b % cfg.loop_query_stride == 0, b % cfg.loop_query_stride_segments == 0
+        if len(cand) == 0 or not (on_same or on_other):
             continue
+        if not (on_same and on_other):
+            cand = cand[(kf_segment[cand] == kf_segment[b]) == on_same]
+            if len(cand) == 0:
+                continue
         same = kf_segment[cand] == kf_segment[b]
         score = np.zeros(len(cand))
         keep = np.ones(len(cand), bool)

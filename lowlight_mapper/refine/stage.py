@@ -608,12 +608,13 @@ def _scaled_loop_config(cfg: RefineConfig, k_all: int, k_kept: int) -> tuple[Ref
     and the values used."""
     from dataclasses import replace
 
-    names = ("loop_min_gap_keyframes", "loop_query_stride", "loop_query_skip")
+    names = ("loop_min_gap_keyframes", "loop_query_stride", "loop_query_stride_segments", "loop_query_skip")
     if not cfg.ba_keyframe_scale_loops or k_kept >= k_all:
         return cfg, {n: getattr(cfg, n) for n in names}
     r = k_kept / k_all
     new = replace(cfg, loop_min_gap_keyframes=max(2, int(round(cfg.loop_min_gap_keyframes * r))),
                   loop_query_stride=max(1, int(round(cfg.loop_query_stride * r))),
+                  loop_query_stride_segments=max(1, int(round(cfg.loop_query_stride_segments * r))),
                   loop_query_skip=max(0, int(round(cfg.loop_query_skip * r))))
     return new, {n: getattr(new, n) for n in names}
 
