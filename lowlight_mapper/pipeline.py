@@ -704,10 +704,9 @@ WARM_MODULES = ("torch", "cv2", "lowlight_mapper.track.kernels:warm", "scipy.spa
 #: held back until :func:`warm_later` (the pipeline calls it once enhance is done); none by default
 WARM_LATER: tuple[str, ...] = ()
 #: the stage that needs each warm module / call first (the plan keeps only those of stages that run)
-WARM_NEEDED_BY = {"torch": "10_enhance", "cv2": "20_track", "matplotlib.pyplot": "50_export",
-                  "lowlight_mapper.track.kernels:warm": "20_track",
+WARM_NEEDED_BY = {"torch": "10_enhance", "cv2": "20_track", "lowlight_mapper.track.kernels:warm": "20_track",
                   "scipy.sparse.csgraph": "30_refine", "scipy.optimize": "30_refine", "pycolmap": "30_refine",
-                  "open3d": "40_fuse", "lowlight_mapper.fuse.kernels:warm": "40_fuse", "trimesh": "50_export"}
+                  "open3d": "40_fuse", "lowlight_mapper.fuse.kernels:warm": "40_fuse"}
 
 
 def warm_plan(rec: Any, to_run: Iterable[str]) -> dict:
@@ -797,7 +796,7 @@ def warm_later() -> None:
 
 
 def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = WARM_LATER,
-                 later_timeout_s: float = 60.0, calls: Iterable[str] = ()) -> None:
+                 later_timeout_s: float = 60.0) -> None:
     """Import the heavy libraries of the later stages in a background thread (once per process).
 
     Loading Open3D, pycolmap, matplotlib, numba's compiled kernels (and torch, when the enhancer runs on
@@ -805,7 +804,7 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
     most of it is reading and relocating shared libraries, which overlaps with the enhance stage's work.
     An entry ``"module:function"`` imports the module and calls the function (e.g. loading compiled
     kernels, or compiling them on the first run after an install). ``later`` entries wait until
-    :func:`warm_later` is called (or ``later_timeout_s``); ``calls`` run after everything. A module a
+    :func:`warm_later` is called (or ``later_timeout_s``). A module a
     stage imports while the thread is still on it is simply waited for (Python's per-module import
     lock), and a stage that needs a ``later`` module earlier imports it itself. Open3D is imported
     without dash and plotly (:func:`defer_open3d_plotly`). Off with ``LOWLIGHT_MAPPER_WARM_IMPORTS=0``.
@@ -836,7 +835,7 @@ def warm_imports(modules: Iterable[str] = WARM_MODULES, later: Iterable[str] = W
             defer_open3d_plotly()
         except Exception as e:  # noqa: BLE001 - then Open3D is imported whole
             log.debug("open3d plotly stand-in not installed: %s", e)
-        for i, m in enumerate(modules + later + tuple(calls)):
+        for i, m in enumerate(modules + later):
             if i == len(modules) and later:
                 gate.wait(timeout=later_timeout_s)
             mod, _, fn = m.partition(":")

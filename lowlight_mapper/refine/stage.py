@@ -358,7 +358,7 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     if cfg.ba_max_tracks_per_keyframe > 0:
         t = time.perf_counter()
         n0 = len(data.obs_kf)
-        data = _subset_tracks(data, ba_track_mask(cfg, data))
+        data = data.subset_observations(ba_track_mask(cfg, data))
         stats["ba_tracks"] = {"max_per_keyframe": cfg.ba_max_tracks_per_keyframe, "observations": len(data.obs_kf),
                               "tracks": int(len(np.unique(data.obs_track)))}
         log.info("refine: %d of %d observations in the BA (ba_max_tracks_per_keyframe %d)", len(data.obs_kf), n0,
@@ -594,13 +594,6 @@ def ba_track_mask(cfg: RefineConfig, data: TrackData) -> np.ndarray:
             keep_t[i] = True
             count[kfs] += 1
     return keep_t[inv]
-
-
-def _subset_tracks(data: TrackData, keep: np.ndarray) -> TrackData:
-    from dataclasses import replace
-
-    return replace(data, obs_kf=data.obs_kf[keep], obs_track=data.obs_track[keep], obs_uv=data.obs_uv[keep],
-                   obs_depth_m=data.obs_depth_m[keep])
 
 
 def _scaled_loop_config(cfg: RefineConfig, k_all: int, k_kept: int) -> tuple[RefineConfig, dict]:

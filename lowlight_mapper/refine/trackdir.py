@@ -74,12 +74,16 @@ class TrackData:
         idx = np.nonzero(keep)[0]
         remap = np.full(self.num_keyframes, -1, np.int64)
         remap[idx] = np.arange(len(idx))
-        o = keep[self.obs_kf]
         base = self.extra.get("kf_index")
-        return replace(self, kf_frames=self.kf_frames[idx], kf_segment=self.kf_segment[idx],
-                       kf_world_from_cam=self.kf_world_from_cam[idx], obs_kf=remap[self.obs_kf[o]],
-                       obs_track=self.obs_track[o], obs_uv=self.obs_uv[o], obs_depth_m=self.obs_depth_m[o],
+        sub = self.subset_observations(keep[self.obs_kf])
+        return replace(sub, kf_frames=self.kf_frames[idx], kf_segment=self.kf_segment[idx],
+                       kf_world_from_cam=self.kf_world_from_cam[idx], obs_kf=remap[sub.obs_kf],
                        extra=dict(self.extra, kf_index=idx if base is None else np.asarray(base)[idx]))
+
+    def subset_observations(self, keep: np.ndarray) -> "TrackData":
+        """The same track folder with only the observations where ``keep`` (M,) bool is true."""
+        return replace(self, obs_kf=self.obs_kf[keep], obs_track=self.obs_track[keep], obs_uv=self.obs_uv[keep],
+                       obs_depth_m=self.obs_depth_m[keep])
 
     def frame_pose_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(frame indices, timestamps, VO poses) of the frames that have a pose, matched via timestamps."""
