@@ -910,7 +910,9 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
 
     Stages that ran get ``span_s`` ([start, end] in seconds from ``t_start``, the run's start) and
     ``cpu_span_s`` ([start, end] of the process's CPU clock) beside ``seconds`` / ``cpu_seconds``;
-    ``overlapped_with`` names the stage that ran concurrently (its CPU seconds are then shared).
+    ``overlapped_with`` names the stage that ran concurrently (its CPU seconds are then shared);
+    ``peak_rss_mib`` is the process's peak resident memory at the end of the stage (a high-water mark: the
+    stage where it rises is the one that needed the memory).
     """
     meta = run_meta = RunDir(root).manifest().get("meta", {})
     stages = {}
@@ -928,6 +930,8 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
             stages[name]["cpu_span_s"] = [round(res.cpu_span[0], 3), round(res.cpu_span[1], 3)]
         if not res.skipped and stage_json.get("overlapped_with"):
             stages[name]["overlapped_with"] = stage_json["overlapped_with"]
+        if not res.skipped and stage_json.get("peak_rss_mib") is not None:
+            stages[name]["peak_rss_mib"] = float(stage_json["peak_rss_mib"])  # the process's high-water mark then
     for name, why in not_applicable.items():
         stages[name] = {"status": "not applicable", "reason": why}
     info = _read_json(root / "00_read" / "info.json")

@@ -279,7 +279,8 @@ class RunDir:
         cpu_seconds = c1 - c0
         info = {"stage": name, "key": key, "version": str(version), "inputs": inputs, "config": config,
                 "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3),
-                "load_avg_1min": _load_avg(), "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra,
+                "load_avg_1min": _load_avg(), "peak_rss_mib": round(peak_rss_mib(), 1),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra,
                 "outputs": outputs}
         (tmp / STAGE_FILE).write_text(json.dumps(info, indent=2, default=_json_default))
         # swap into place: old folder aside, new folder in, old folder removed
@@ -293,10 +294,35 @@ class RunDir:
         if trash is not None:
             shutil.rmtree(trash, ignore_errors=True)
         self._update_manifest(name, {"key": key, "version": str(version), "status": "done", "started": started,
-                                     "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3), **extra})
-        log.info("stage %s: done in %.1f s (CPU %.1f s%s)", name, seconds, cpu_seconds,
-                 f" of the process, shared with {extra['overlapped_with']}" if extra.get("overlapped_with") else "")
+                                     "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3),
+                                     "peak_rss_mib": info["peak_rss_mib"], **extra})
+        log.info("stage %s: done in %.1f s (CPU %.1f s%s; process peak %.0f MiB)", name, seconds, cpu_seconds,
+                 f" of the process, shared with {extra['overlapped_with']}" if extra.get("overlapped_with") else "",
+                 info["peak_rss_mib"])
         return StageResult(name, final, key, False, seconds, outputs, cpu_seconds, (t0, t1), (c0, c1))
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process so far, MiB.
+
+    Linux: ``VmHWM`` of ``/proc/self/status`` (the high-water mark of this process's own memory map,
+    new at ``exec``). ``ru_maxrss`` survives ``fork`` + ``exec``, so a benchmark child started from a
+    600 MiB parent reported at least 600 MiB whatever it used (session 7); it stays the fallback elsewhere
+    (KiB on Linux).
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (ImportError, OSError):  # no resource module (Windows)
+        return float("nan")
 
 
 def _load_avg() -> float | None:

@@ -200,3 +200,35 @@ def test_prefetch_starts_at_once_and_stops_when_dropped():
             break
         time.sleep(0.1)
     assert not any(t.name == "t-prefetch" for t in threading.enumerate())
+
+
+def _rss_file_kib() -> int | None:
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("RssFile:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+@pytest.mark.skipif(_rss_file_kib() is None, reason="needs Linux's RssFile")
+def test_reading_every_frame_does_not_grow_resident_memory(tmp_path):
+    # a memory map made every frame read once count in the reader's resident memory (3000 frames: +0.9 GiB)
+    rng = np.random.default_rng(0)
+    h, w, n = 480, 640, 120  # 37 MB of grey and 110 MB of colour
+    with FrameStore(tmp_path / "fs", color="stored") as fs:
+        for i in range(n):
+            fs.write(i, i / 30.0, rng.integers(0, 256, (h, w), dtype=np.uint8),
+                     rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+    fs = FrameStore(tmp_path / "fs")
+    before = _rss_file_kib()
+    total = 0
+    for i in range(n):
+        g, c = fs.grey(i), fs.color(i)
+        assert g.shape == (h, w) and c.shape == (h, w, 3) and g.flags.writeable
+        total += int(g[0, 0]) + int(c[0, 0, 0])
+    grown_mib = (_rss_file_kib() - before) / 1024
+    assert grown_mib < 20, f"file-backed resident memory grew by {grown_mib:.0f} MiB reading {n} frames"
+    fs.close()
+    assert fs._fds == {}

@@ -6,11 +6,12 @@ import datetime as _dt
 import json
 import os
 import platform
-import resource
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from ..run import peak_rss_mib  # noqa: F401 - the benchmark tables' memory column (defined with the run accounting)
 
 
 def machine_info() -> dict:
@@ -33,24 +34,6 @@ def machine_info() -> dict:
 def stamp(command: str | None = None) -> dict:
     return {"date": _dt.datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": machine_info(),
             "command": command or " ".join(["lowlight-mapper"] + sys.argv[1:])}
-
-
-def peak_rss_mib() -> float:
-    """Peak resident memory of this process so far, MiB.
-
-    Linux: ``VmHWM`` of ``/proc/self/status`` (the high-water mark of this process's own memory map,
-    new at ``exec``). ``ru_maxrss`` survives ``fork`` + ``exec``, so a benchmark child started from a
-    600 MiB parent reported at least 600 MiB whatever it used (session 7); it stays the fallback elsewhere
-    (KiB on Linux).
-    """
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 @dataclass

@@ -73,6 +73,8 @@ def print_summary(summary: dict, out) -> None:
             cpu = f"  (CPU {st['cpu_seconds']:.1f} s)" if st.get("cpu_seconds") and st["status"] == "ran" else ""
             if cpu and st.get("overlapped_with"):
                 cpu = f"  (CPU {st['cpu_seconds']:.1f} s, whole process; ran alongside {st['overlapped_with']})"
+            if cpu and st.get("peak_rss_mib"):
+                cpu += f"  peak {st['peak_rss_mib']:.0f} MiB"
             print(f"  {name:<12} {st['status']:<7} {st['seconds']:8.1f} s{cpu}")
     rt = summary.get("realtime")
     if rt:

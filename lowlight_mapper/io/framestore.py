@@ -11,8 +11,9 @@ Layout of ``DIR`` (store version 2)::
 
 Why raw arrays and not one PNG/JPEG per frame (store version 1): encoding a 640x480 grey PNG
 (level 1) costs ~7 ms of CPU and decoding it ~3.5 ms, a JPEG (quality 95) 1.5 + 2 ms, per frame
-and per stage that reads it; appending raw bytes and reading them back through a memory map costs
-~0.1 ms. The price is disk: 0.3 MB per 640x480 grey frame instead of ~0.2 MB as PNG.
+and per stage that reads it; appending raw bytes and reading them back with positional reads costs
+~0.1 ms (not through a memory map: its pages would count in the reader's resident memory). The
+price is disk: 0.3 MB per 640x480 grey frame instead of ~0.2 MB as PNG.
 
 ``color: derived`` (what the enhance stage writes for colour recordings): no colour is stored. The
 enhancers map grey to grey and colour gets the grey gain ``(E + 2) / (G + 2)`` (E, G: enhanced and
@@ -101,7 +102,7 @@ class FrameStore:
         self._index: dict[int, float] | None = None
         self._rows: dict[int, int] | None = None
         self._meta: dict | None = None
-        self._mm: dict[str, np.ndarray] = {}
+        self._fds: dict[str, tuple[int, int]] = {}  # file name -> (read descriptor, rows it was checked for)
         self._fh = None
         self._grey_fh = None
         self._color_fh = None
@@ -175,10 +176,19 @@ class FrameStore:
             if fh is not None:
                 fh.close()
                 setattr(self, name, None)
-        self._mm = {}
+        for fd, _ in self._fds.values():
+            os.close(fd)
+        self._fds = {}
 
     def __enter__(self) -> "FrameStore":
         return self
+
+    def __del__(self):
+        try:
+            for fd, _ in getattr(self, "_fds", {}).values():  # read descriptors only (writers close explicitly)
+                os.close(fd)
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
     def __exit__(self, *exc) -> None:
         self.close()
@@ -226,25 +236,36 @@ class FrameStore:
     def __contains__(self, index: int) -> bool:
         return index in self.index
 
-    def _array(self, name: str, channels: int) -> np.ndarray:
-        mm = self._mm.get(name)
+    def _read_row(self, name: str, channels: int, row: int) -> np.ndarray:
+        """Row ``row`` of ``name`` as a new array, read with ``pread`` from a descriptor kept open.
+
+        Not a memory map: the pages of a mapped file count in the process's resident memory as they are
+        touched, so a stage reading every frame of a long recording once grew by the whole file (3000
+        frames: +0.9 GiB of RSS in the track stage); a positional read leaves them in the page cache only.
+        """
         self.index
         n = self._nrows
-        if mm is None or mm.shape[0] != n:
-            m = self.meta
-            h, w = int(m["height"]), int(m["width"])
+        got = self._fds.get(name)
+        m = self.meta
+        h, w = int(m["height"]), int(m["width"])
+        frame_bytes = h * w * channels
+        if got is None or got[1] != n:
             p = self.root / name
             if self._grey_fh is not None:
                 self._grey_fh.flush()
                 if self._color_fh is not None:
                     self._color_fh.flush()
-            frame_bytes = h * w * channels
             if not p.is_file() or p.stat().st_size < n * frame_bytes:
                 raise InputError(p, f"missing or truncated: {n} frames of {w}x{h}x{channels} expected")
-            shape = (n, h, w) if channels == 1 else (n, h, w, channels)
-            mm = np.memmap(p, dtype=np.uint8, mode="r", shape=shape) if n else np.zeros(shape, np.uint8)
-            self._mm[name] = mm
-        return mm
+            if got is not None:
+                os.close(got[0])
+            got = self._fds[name] = (os.open(p, os.O_RDONLY), n)
+        buf = bytearray(frame_bytes)
+        done = os.preadv(got[0], [buf], row * frame_bytes)
+        if done != frame_bytes:
+            raise InputError(self.root / name, f"row {row}: {done} of {frame_bytes} bytes in the file")
+        shape = (h, w) if channels == 1 else (h, w, channels)
+        return np.frombuffer(buf, np.uint8).reshape(shape)
 
     def _row(self, index: int, where: Path) -> int:
         self.index
@@ -257,7 +278,7 @@ class FrameStore:
         """The stored grey frame ``(H, W) uint8`` (a copy)."""
         if self.meta["version"] == 1:
             return self._read_v1_grey(index)
-        return np.array(self._array("grey.u8", 1)[self._row(index, self.root / "grey.u8")])
+        return self._read_row("grey.u8", 1, self._row(index, self.root / "grey.u8"))
 
     def color(self, index: int, raw_color_u8: np.ndarray | None = None,
               raw_grey_u8: np.ndarray | None = None) -> np.ndarray | None:
@@ -271,7 +292,7 @@ class FrameStore:
         if self.meta["version"] == 1:
             return self._read_v1_color(index)
         if mode == "stored":
-            return np.array(self._array("color.u8", 3)[self._row(index, self.root / "color.u8")])
+            return self._read_row("color.u8", 3, self._row(index, self.root / "color.u8"))
         if mode == "derived":
             if raw_color_u8 is None and self.source is not None and getattr(self.source, "random_access", False):
                 raw_color_u8 = self.source[int(index)].color_u8
