@@ -46,6 +46,17 @@ that BA does not optimise:
   says which; the focal lengths the data prefer are in ``stats.json``). Every sequence's numbers
   are in docs/notes/refine.md ("Session 4b").
 
+  The two axes are not determined equally well. On a planar walk (camera at a constant height,
+  turning mostly about the vertical, its y axis near the vertical) scaling fy together with the
+  points' heights relative to the camera changes no projection and no depth, so only the pitch /
+  roll sway and the bob pin fy: on the demo site a 1 % change of fy (everything else re-fitted)
+  raises the BA cost ~70x less than a 1 % change of fx, and the fitted fy depends on which points
+  the fit sees (random halves of the demo's points: fy -1.15 .. +0.94 %, fx -0.14 .. +0.08 %). The
+  full fit therefore uses every point up to ``FULL_FIT_MAX_OBSERVATIONS`` (50 000 observations,
+  virtual depth ones included; every k-th point above): thinned to every 2nd point (the earlier
+  30 000 cap) the five demo track seeds' exact camera fitted fy -0.82 .. +0.94 %, with every point
+  -0.29 .. +0.05 % (fx within 0.13 % either way); docs/notes/refine.md, "Session 8".
+
 :func:`judge` compares, the stage acts: a refinement with loops that fails is redone without
 them; one without loops that fails leaves the VO poses in place. The verdict and the numbers go to
 ``stats.json`` (``safeguard``).
@@ -172,7 +183,7 @@ def judge(cfg: RefineConfig, intr: Intrinsics, kf_vo: np.ndarray, kf_refined: np
 
 
 __all__ = ["holdout_mask", "track_consistency", "step_changes", "judge", "camera_check", "camera_decision",
-           "residual_noise_px", "first_real_images"]
+           "residual_noise_px", "first_real_images", "FULL_FIT_MAX_OBSERVATIONS", "HALF_FIT_MAX_OBSERVATIONS"]
 
 
 def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[float, float],
@@ -208,7 +219,7 @@ def camera_decision(cfg: RefineConfig, width: int, height: int, f_given: tuple[f
     return out
 
 
-def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int = 30000,
+def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: int | None = None,
                  split: bool | None = None, noise_px: float | None = None) -> dict:
     """Self-calibration test of the camera model on a bundle-adjusted reconstruction (see the module docstring).
 
@@ -216,34 +227,39 @@ def camera_check(cfg: RefineConfig, rec, num_keyframes: int, max_observations: i
     passing full fit, on copies holding the points first seen in each half of the keyframes); returns
     :func:`camera_decision`'s dict plus ``fx_fit``, ``fy_fit``, ``noise_px`` (robust per-axis spread of the real
     camera's reprojection residuals in ``rec``; given as ``noise_px`` when the caller measured it already) and
-    ``message``. Problems with more than ``max_observations``
-    observations (virtual depth ones included) use every k-th point for the trial (each half too).
+    ``message``. Problems with more than ``max_observations`` observations (virtual depth ones included; default
+    :data:`FULL_FIT_MAX_OBSERVATIONS`) use every k-th point for the full fit; each half is capped at
+    ``min(max_observations, HALF_FIT_MAX_OBSERVATIONS)`` the same way.
     """
     from .colmap import CAMERA_ID
 
     cam = rec.camera(CAMERA_ID)
     fx, fy = float(cam.params[0]), float(cam.params[1])
     noise = residual_noise_px(rec, num_keyframes) if noise_px is None else float(noise_px)
-    fit = _self_calibrate(cfg, rec, None, max_observations)
+    cap = FULL_FIT_MAX_OBSERVATIONS if max_observations is None else int(max_observations)
+    fit = _self_calibrate(cfg, rec, None, cap)
     res = camera_decision(cfg, cam.width, cam.height, (fx, fy), fit, noise)
     res.update(fx_fit=float(fit[0]), fy_fit=float(fit[1]), noise_px=float(noise))
     if (cfg.camera_check_split if split is None else split) and res["ok"]:
-        return camera_split_check(cfg, rec, num_keyframes, res, max_observations)
+        return camera_split_check(cfg, rec, num_keyframes, res, min(cap, HALF_FIT_MAX_OBSERVATIONS))
     return _finish(res, fx, fy)
 
 
-def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict, max_observations: int = 30000,
+def camera_split_check(cfg: RefineConfig, rec, num_keyframes: int, full: dict,
+                       max_observations: int | None = None,
                        first: dict[int, int] | None = None) -> dict:
     """The split-half part of :func:`camera_check` on ``rec`` (the refinement the safeguard would keep), given the
     full fit's result ``full``. The stage runs it after the held-out judgement, so that a refinement bent by a
     wrong loop (whose halves disagree for that reason) is first redone without the loop. ``first``:
-    :func:`first_real_images` of ``rec`` when the caller measured it already."""
+    :func:`first_real_images` of ``rec`` when the caller measured it already. ``max_observations``: each half's cap
+    (default :data:`HALF_FIT_MAX_OBSERVATIONS`)."""
     from .colmap import CAMERA_ID
 
     cam = rec.camera(CAMERA_ID)
     fx, fy = float(cam.params[0]), float(cam.params[1])
     res = dict(full)
     K = num_keyframes
+    max_observations = HALF_FIT_MAX_OBSERVATIONS if max_observations is None else int(max_observations)
     if res["ok"] and res["conclusive"] and K >= 2 * _MIN_HALF_KEYFRAMES:
         if first is None:
             first = first_real_images(rec, K)  # the halves' copies have rec's points and ids
@@ -272,6 +288,13 @@ def _finish(res: dict, fx: float, fy: float) -> dict:
 
 _MIN_HALF_KEYFRAMES = 8  # each half of the split test needs this many keyframes (else: the full fit decides)
 _MIN_HALF_OBSERVATIONS = 1000
+#: the full self-calibration uses every point up to this many observations (virtual depth ones included), every k-th
+#: point above: thinned to every 2nd point (the old cap of 30 000), the demo's exact camera fitted fy anywhere in
+#: -0.82 .. +0.94 % over five track seeds (fy is weakly determined on a planar walk, see the module docstring); with
+#: every point -0.29 .. +0.05 %. 50 000 covers the demo (~40 000); the 300 x 200 case (62 000) keeps every 2nd point.
+FULL_FIT_MAX_OBSERVATIONS = 50000
+#: each half of the split test: every point up to this many observations (the demo's halves have ~20 000)
+HALF_FIT_MAX_OBSERVATIONS = 30000
 
 
 def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, max_observations: int,
@@ -301,7 +324,7 @@ def _self_calibrate(cfg: RefineConfig, rec, keyframes: tuple[int, int] | None, m
     n_obs = int(trial.compute_num_observations())
     if keyframes is not None and n_obs < _MIN_HALF_OBSERVATIONS:
         return None
-    if n_obs > max_observations:  # large problems: every k-th point is plenty to fix two focal lengths
+    if n_obs > max_observations:  # large problems: every k-th point (fx stays put; fy on a planar walk needs many)
         k = int(np.ceil(n_obs / max_observations))
         for n, pid in enumerate(sorted(trial.point3D_ids())):
             if n % k:

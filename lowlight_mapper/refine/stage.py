@@ -54,7 +54,9 @@ from .trackdir import TrackData, load_track_dir
 
 log = logging.getLogger(__name__)
 
-STAGE_VERSION = 5  # 3: camera-model check in the safeguard (camera_rejected); 4: depth refinement (depth_graph: auto); 5: camera check with a 1 % focal tolerance + split-half test
+STAGE_VERSION = 6  # 3: camera-model check in the safeguard (camera_rejected); 4: depth refinement (depth_graph:
+# auto); 5: camera check with a 1 % focal tolerance + split-half test; 6: its full fit on every point up to
+# 50 000 observations
 
 
 def _image_names(data: TrackData) -> list[str]:
