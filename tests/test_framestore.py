@@ -232,3 +232,18 @@ def test_reading_every_frame_does_not_grow_resident_memory(tmp_path):
     assert grown_mib < 20, f"file-backed resident memory grew by {grown_mib:.0f} MiB reading {n} frames"
     fs.close()
     assert fs._fds == {}
+
+
+def test_a_pickled_store_reads_with_its_own_descriptor(tmp_path):
+    import pickle
+
+    with FrameStore(tmp_path / "fs") as fs:
+        for i in range(3):
+            fs.write(i, i / 30.0, np.full((8, 6), 10 * i, np.uint8))
+    fs = FrameStore(tmp_path / "fs")
+    assert fs.grey(1)[0, 0] == 10 and len(fs._fds) == 1
+    copy = pickle.loads(pickle.dumps(fs))
+    assert copy._fds == {}
+    fs.close()  # the original's descriptor is gone; the copy opens its own
+    assert copy.grey(2)[0, 0] == 20
+    copy.close()

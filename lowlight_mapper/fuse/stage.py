@@ -177,8 +177,7 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
     """Fuse every frame of ``seq`` that has a pose in ``trajectory`` into ``out_dir`` (see module doc)."""
     import open3d as o3d
 
-    from ..run import peak_rss_mib
-    from ..run import atomic_write_json
+    from ..run import atomic_write_json, peak_rss_mib
     from .clean import clean_mesh, decimate_mesh, mesh_area, write_mesh_atomic, write_point_cloud_atomic
     from .site import fit_site_frame
 

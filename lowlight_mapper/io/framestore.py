@@ -183,6 +183,11 @@ class FrameStore:
     def __enter__(self) -> "FrameStore":
         return self
 
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_fds"] = {}  # descriptors are this process's: a copy (another process, a pickle) opens its own
+        return state
+
     def __del__(self):
         try:
             for fd, _ in getattr(self, "_fds", {}).values():  # read descriptors only (writers close explicitly)
