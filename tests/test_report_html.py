@@ -76,7 +76,8 @@ def make_fake_run(root: Path, n: int = 60, with_gt: bool = True) -> dict:
         "info": {"frames": n, "sensor": "rgbd", "rate_hz": 30.0, "resolution": [64, 48]},
         "stages": {"00_read": {"status": "cached", "seconds": 0.1, "outputs": {"frames": n}},
                    "10_enhance": {"status": "ran", "seconds": 3.2, "outputs": {}},
-                   "20_track": {"status": "ran", "seconds": 4.0, "outputs": {"lost": 1}},
+                   "20_track": {"status": "ran", "seconds": 4.0, "cpu_seconds": 6.5, "peak_rss_mib": 487.2,
+                                "outputs": {"lost": 1}},
                    "30_refine": {"status": "ran", "seconds": 2.0, "outputs": {"loops": 1}},
                    "40_fuse": {"status": "not applicable", "reason": "the recording has no depth"},
                    "50_export": {"status": "ran", "seconds": 0.5, "outputs": {}},
@@ -104,6 +105,7 @@ def test_report_is_self_contained_with_every_section(tmp_path):
     assert "not available" in text  # the raw frames: the recording does not exist here
     assert "ATE RMSE 0.034" in text or "0.0345" in text
     assert "not applicable (the recording has no depth)" in text
+    assert "4.00 s (CPU 6.50 s, process peak 487 MiB)" in text  # the stage accounting of report.json
     # the numbers of report.json ride along, parseable
     blob = re.search(r'<script type="application/json" id="report-json">(.*?)</script>', text, re.S).group(1)
     assert json.loads(blob)["metrics"]["fscore"] == 0.91

@@ -486,7 +486,13 @@ def timings_section(summary: dict) -> str:
         names.append(name)
         secs.append(s)
         cached.append(st.get("status") == "cached")
-        rows.append((name, f"{s:.2f} s" + (" (cached: time of the run that made it)" if cached[-1] else "")))
+        extra = []
+        if not cached[-1] and st.get("cpu_seconds"):
+            extra.append(f"CPU {float(st['cpu_seconds']):.2f} s")
+        if not cached[-1] and st.get("peak_rss_mib"):  # the process's high-water mark when the stage ended
+            extra.append(f"process peak {float(st['peak_rss_mib']):.0f} MiB")
+        rows.append((name, f"{s:.2f} s" + (" (cached: time of the run that made it)" if cached[-1] else "")
+                     + (f" ({', '.join(extra)})" if extra else "")))
     out = ""
     if names:
         fig = _figure(7, 0.45 * len(names) + 0.8)
