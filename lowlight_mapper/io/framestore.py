@@ -254,7 +254,7 @@ class FrameStore:
         m = self.meta
         h, w = int(m["height"]), int(m["width"])
         frame_bytes = h * w * channels
-        if got is None or got[1] != n:
+        if got is None or got[1] != n:  # first read, or rows appended since: check the size again
             p = self.root / name
             if self._grey_fh is not None:
                 self._grey_fh.flush()
@@ -262,9 +262,7 @@ class FrameStore:
                     self._color_fh.flush()
             if not p.is_file() or p.stat().st_size < n * frame_bytes:
                 raise InputError(p, f"missing or truncated: {n} frames of {w}x{h}x{channels} expected")
-            if got is not None:
-                os.close(got[0])
-            got = self._fds[name] = (os.open(p, os.O_RDONLY), n)
+            got = self._fds[name] = (os.open(p, os.O_RDONLY) if got is None else got[0], n)
         buf = bytearray(frame_bytes)
         done = os.preadv(got[0], [buf], row * frame_bytes)
         if done != frame_bytes:

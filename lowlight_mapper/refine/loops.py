@@ -575,9 +575,13 @@ def _pose_graph_problem(T0: np.ndarray, edges: list[tuple[int, int, np.ndarray]]
     def edge_translations(Si, Sj):  # the translation rows of edge_residuals
         return (Zinv @ _sim3_inv(Si) @ Sj)[:, :3, 3] * wt
 
+    last: dict = {}  # the latest resid(x): least_squares asks for the Jacobian at the x it just evaluated
+
     def resid(x):
         S = node_matrices(unknowns(x))
-        return edge_residuals(S[ei], S[ej]).ravel()
+        f = edge_residuals(S[ei], S[ej])
+        last.update(x=np.array(x, copy=True), S=S, f=f)
+        return f.ravel()
 
     # the Jacobian's pattern: edge e's dof rows x the dof columns of each free end (i ends, then j ends)
     ok_i, ok_j = col[ei] >= 0, col[ej] >= 0
@@ -595,8 +599,11 @@ def _pose_graph_problem(T0: np.ndarray, edges: list[tuple[int, int, np.ndarray]]
 
     def jac(x):
         X = unknowns(x)
-        S = node_matrices(X)
-        f0 = edge_residuals(S[ei], S[ej])
+        if "x" in last and np.array_equal(last["x"], x):
+            S, f0 = last["S"], last["f"]
+        else:
+            S = node_matrices(X)
+            f0 = edge_residuals(S[ei], S[ej])
         h = rel_step * ((X >= 0).astype(float) * 2 - 1) * np.maximum(1.0, np.abs(X))
         dX = (X + h) - X
         Gi = np.zeros((E, dof, dof))  # [edge, residual row, unknown of the i end]

@@ -508,7 +508,8 @@ def refine_stage(cfg: RefineConfig, seq, frames, track_dir: str | Path, out_dir:
     stats["time"] = timings
     _write_text(out_dir / "stats.json", json.dumps(stats, indent=2, default=_json) + "\n")
     log.info("refine: %d keyframes, %d points, %d loops, reprojection %.2f -> %.2f px, safeguard %s, %.1f s",
-             stats["keyframes"], stats["points"], stats["loops_found"], stats["reproj_before_px"], stats["reproj_after_px"],
+             stats["keyframes"], stats["points"], stats["loops_found"], stats["reproj_before_px"],
+             stats["reproj_after_px"],
              stats.get("safeguard", {}).get("decision", "off"), timings["total_s"])
     out = {"keyframes": stats["keyframes"], "frames": len(traj), "points": stats["points"],
            "loops_found": stats["loops_found"],
@@ -603,15 +604,12 @@ def _scaled_loop_config(cfg: RefineConfig, k_all: int, k_kept: int) -> tuple[Ref
     and the values used."""
     from dataclasses import replace
 
-    names = ("loop_min_gap_keyframes", "loop_query_stride", "loop_query_stride_segments", "loop_query_skip")
-    if not cfg.ba_keyframe_scale_loops or k_kept >= k_all:
-        return cfg, {n: getattr(cfg, n) for n in names}
-    r = k_kept / k_all
-    new = replace(cfg, loop_min_gap_keyframes=max(2, int(round(cfg.loop_min_gap_keyframes * r))),
-                  loop_query_stride=max(1, int(round(cfg.loop_query_stride * r))),
-                  loop_query_stride_segments=max(1, int(round(cfg.loop_query_stride_segments * r))),
-                  loop_query_skip=max(0, int(round(cfg.loop_query_skip * r))))
-    return new, {n: getattr(new, n) for n in names}
+    lowest = {"loop_min_gap_keyframes": 2, "loop_query_stride": 1, "loop_query_stride_segments": 1,
+              "loop_query_skip": 0}
+    if cfg.ba_keyframe_scale_loops and k_kept < k_all:
+        r = k_kept / k_all
+        cfg = replace(cfg, **{n: max(lo, int(round(getattr(cfg, n) * r))) for n, lo in lowest.items()})
+    return cfg, {n: getattr(cfg, n) for n in lowest}
 
 
 def _cloud_keeping_loader(depth_loader, data: TrackData, cfg: RefineConfig, kept: dict):
