@@ -78,3 +78,57 @@ def test_triangulate_rejects_points_behind_and_small_angles():
     P, ok = triangulate(K, a, b, pa, pb, 1.0, 1.0)
     assert ok.tolist() == [True, False]  # the far point is seen under < 1 degree
     np.testing.assert_allclose(P[0], X[0], atol=1e-6)
+
+
+def _two_view(n: int, keep: int, seed: int = 0):
+    """A reference frame with ``n`` tracks and a later one that kept ``keep`` of them, after the camera moved
+    0.15 m forward while turning 6 degrees: every point is seen under 1-2 degrees (too little for the strict start)."""
+    from lowlight_mapper.geometry import Intrinsics
+
+    rng = np.random.default_rng(seed)
+    intr = Intrinsics(640, 480, 500.0, 500.0, 320.0, 240.0)
+    K = intr.K
+    cur_from_ref = np.eye(4)
+    yaw = np.radians(6.0)
+    cur_from_ref[:3, :3] = [[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]
+    cur_from_ref[:3, 3] = cur_from_ref[:3, :3] @ np.array([0.0, 0.0, -0.15])
+    pts, uv0, uv1 = [], [], []
+    while len(pts) < n:
+        X = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(3.0, 6.0)])
+        Xc = cur_from_ref[:3, :3] @ X + cur_from_ref[:3, 3]
+        a = np.degrees(np.arccos(X @ (X - (-cur_from_ref[:3, :3].T @ cur_from_ref[:3, 3]))
+                                 / np.linalg.norm(X) / np.linalg.norm(X + cur_from_ref[:3, :3].T @ cur_from_ref[:3, 3])))
+        p0, p1 = K @ X, K @ Xc
+        p0, p1 = p0[:2] / p0[2], p1[:2] / p1[2]
+        if Xc[2] > 0.5 and 1.1 < a < 1.9 and (0 < p0).all() and (0 < p1).all() and p0[0] < 640 and p1[0] < 640 \
+                and p0[1] < 480 and p1[1] < 480:
+            pts.append(X)
+            uv0.append(p0)
+            uv1.append(p1)
+    ids = np.arange(n, dtype=np.int64)
+    return intr, ids, np.array(uv0, np.float32), ids[:keep], np.array(uv1, np.float32)[:keep], cur_from_ref
+
+
+@pytest.mark.parametrize("keep, starts", [(150, False), (90, True)])
+def test_mono_start_is_relaxed_once_the_reference_loses_half_its_tracks(keep, starts):
+    """A walk that turns while it moves forward: 1-2 degree points only. While the reference keeps most of its
+    tracks the strict start waits (60 points under 2 degrees); with fewer than half left it starts on the relaxed
+    test (40 points under 1 degree) with the right motion, instead of restarting from a new reference."""
+    intr, ids0, uv0, ids1, uv1, cur_from_ref = _two_view(200, keep)
+    grey = np.zeros((480, 640), np.uint8)
+    tr = MonoTracker(TrackConfig(), intr)
+    tr.ref = (0, 0.0, ids0, uv0, grey, np.eye(4))
+    pose = tr._try_initialise(10, 10 / 30.0, ids1, uv1, grey)
+    assert (pose is not None) == starts
+    strict = MonoTracker(TrackConfig(mono_init_relaxed_angle_deg=2.0), intr)  # the start before the relaxation
+    strict.ref = tr.ref
+    assert strict._try_initialise(10, 10 / 30.0, ids1, uv1, grey) is None
+    if starts:
+        ref_from_cur = pose  # world = the reference camera
+        t_true = np.linalg.inv(cur_from_ref)[:3, 3]
+        t_est = ref_from_cur[:3, 3]
+        cosang = t_est @ t_true / np.linalg.norm(t_est) / np.linalg.norm(t_true)
+        assert cosang > 0.98  # the direction of travel within ~11 degrees (the scale is arbitrary; measured 9)
+        R_err = ref_from_cur[:3, :3].T @ np.linalg.inv(cur_from_ref)[:3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 0.6  # measured 0.38 (6 degrees turned)
+        assert len(tr.map_xyz) >= TrackConfig().mono_init_relaxed_points

@@ -65,6 +65,12 @@ class TrackConfig:
     mono_init_parallax_px: float = 25.0  # monocular: median parallax needed for the two-view start
     mono_min_init_points: int = 60  # monocular: triangulated points needed to accept the start
     mono_min_angle_deg: float = 2.0  # monocular: minimum triangulation angle of a new point
+    # monocular two-view start, relaxed once fewer than half of the reference frame's tracks are left: this many
+    # points seen under this angle suffice (ORB-SLAM2's start asks for 50 under 1 degree). Without it a walk that
+    # turns while it moves forward lost the reference's tracks before 60 points reached 2 degrees, and restarted
+    # every ~15 frames (the demo site: 43 % of its frames posed; docs/notes/track.md, Session 9)
+    mono_init_relaxed_points: int = 40
+    mono_init_relaxed_angle_deg: float = 1.0
     # write stats.png: null (default) = the `track` command writes it, a pipeline run does not (its report.html
     # has the same plot; matplotlib then stays out of the mapping time: ~0.5 s of CPU); true / false: always / never
     stats_plot: Optional[bool] = None

@@ -8,8 +8,10 @@ median depth of the first points is 1, and it is said so in the log and in the o
    parallax passes ``mono_init_parallax_px``; then the essential matrix (RANSAC), ``recoverPose``
    (cheirality), triangulation; points must lie in front of both cameras, reproject within the
    RANSAC threshold and see each other under at least ``mono_min_angle_deg``. With at least
-   ``mono_min_init_points`` of them the map starts, the two frames become keyframes and the frames
-   between them get their poses by PnP (they are ``lost`` until then, ``tracked`` after).
+   ``mono_min_init_points`` of them (or, once fewer than half of the reference's tracks are left,
+   ``mono_init_relaxed_points`` under ``mono_init_relaxed_angle_deg``) the map starts, the two
+   frames become keyframes and the frames between them get their poses by PnP (they are ``lost``
+   until then, ``tracked`` after).
 2. Tracking: PnP RANSAC (seeded) + motion prior + LM on the tracks that carry a map point.
 3. Keyframes (parallax / tracked share): tracks without a point are triangulated between the
    current keyframe and the oldest recent keyframe that saw them.
@@ -149,7 +151,13 @@ class MonoTracker(TrackerBase):
         X, good = triangulate(self.K, np.eye(4), cur_from_ref, p0[inl], p1[inl], 2.0 * cfg.ransac_threshold_px,
                               cfg.mono_min_angle_deg)
         if good.sum() < cfg.mono_min_init_points:
-            return None
+            if len(common) >= 0.5 * len(r_ids) or cfg.mono_init_relaxed_angle_deg >= cfg.mono_min_angle_deg:
+                return None
+            # the reference is losing its tracks: a shorter baseline's start beats waiting for none
+            X, good = triangulate(self.K, np.eye(4), cur_from_ref, p0[inl], p1[inl],
+                                  2.0 * cfg.ransac_threshold_px, cfg.mono_init_relaxed_angle_deg)
+            if good.sum() < cfg.mono_init_relaxed_points:
+                return None
         # scale: median depth of the first points = 1 (arbitrary, said so)
         s = 1.0 / float(np.median(X[good, 2]))
         X = X * s
