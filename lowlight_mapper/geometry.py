@@ -310,8 +310,11 @@ class Trajectory:
 
     # ---- files -------------------------------------------------------------------------------
     @staticmethod
-    def read_tum(path: str | Path) -> "Trajectory":
-        """Read ``timestamp tx ty tz qx qy qz qw`` lines ('#' comments, commas or spaces)."""
+    def read_tum(path: str | Path, allow_empty: bool = False) -> "Trajectory":
+        """Read ``timestamp tx ty tz qx qy qz qw`` lines ('#' comments, commas or spaces).
+
+        A file without poses is an error unless ``allow_empty`` (then an empty trajectory: a stage's
+        output for a recording where tracking never started)."""
         path = Path(path)
         if not path.is_file():
             raise InputError(path, "trajectory file not found")
@@ -329,6 +332,8 @@ class Trajectory:
                 except ValueError:
                     raise InputError(path, f"line {lineno}: not a number in {s[:60]!r}") from None
         if not rows:
+            if allow_empty:
+                return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
             raise InputError(path, "no poses in trajectory file")
         a = np.asarray(rows)
         if not np.all(np.isfinite(a)):

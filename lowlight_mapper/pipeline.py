@@ -222,7 +222,8 @@ def _fuse(ctx: StageContext, out: Path) -> dict | None:
 
 def _export(ctx: StageContext, out: Path) -> dict | None:
     fn = _stage_fn("lowlight_mapper.export.stage", "export_stage")
-    return fn(ctx.recipe.export, ctx.dir("40_fuse"), ctx.dir("30_refine"), out, frames=_frames(ctx))
+    fuse_dir = ctx.dir("40_fuse") if "40_fuse" in ctx.done else None
+    return fn(ctx.recipe.export, fuse_dir, ctx.dir("30_refine"), out, frames=_frames(ctx))
 
 
 def _evaluate(ctx: StageContext, out: Path) -> dict | None:
@@ -255,8 +256,9 @@ STAGES: list[Stage] = [
           module="lowlight_mapper.refine.stage"),
     Stage("40_fuse", ("fuse",), ("00_read", "10_enhance", "30_refine"), _fuse, module="lowlight_mapper.fuse.stage",
           applies=_applies_fuse),
-    Stage("50_export", ("export",), ("30_refine", "40_fuse"), _export, module="lowlight_mapper.export.stage",
-          applies=lambda ctx: _applies_fuse(ctx) and f"no mesh to export ({_applies_fuse(ctx)})"),
+    # without a mesh (no depth, or fuse off) export still writes the COLMAP model, its images and the trajectory
+    Stage("50_export", ("export",), ("30_refine",), _export, module="lowlight_mapper.export.stage",
+          optional_needs=("40_fuse",)),
     Stage("60_evaluate", ("evaluate",), ("00_read", "20_track", "30_refine"), _evaluate,
           module="lowlight_mapper.evaluate.stage", applies=_applies_evaluate, optional_needs=("40_fuse", "50_export")),
 ]

@@ -15,6 +15,10 @@ def test_still_monocular_recording_runs_through(shared_data, tmp_path):
     assert rc == 0
     stats = json.loads((out / "30_refine" / "stats.json").read_text())
     assert "skipped" in stats and stats["points"] == 0
+    # the two-view start never came: no frame has a pose (frame 0, the waiting reference, used to read identity)
+    assert not [ln for ln in (out / "20_track" / "trajectory.tum").read_text().splitlines()
+                if ln.strip() and not ln.startswith("#")]
+    assert "tracking never started" in stats["skipped"]
     metrics = json.loads((out / "60_evaluate" / "metrics.json").read_text())
     assert "trajectory_not_evaluated" in metrics
     assert (out / "report.html").is_file() and (out / "sparse" / "cameras.bin").is_file()

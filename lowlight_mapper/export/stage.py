@@ -14,6 +14,8 @@
 - ``export.json``: what was written and in which frame.
 
 ``refine_dir`` may be None (or lack files): the parts it would give are skipped with a warning.
+``fuse_dir`` None (a recording without depth, or fusion off): no mesh, clouds or plan; the COLMAP
+model, its images, ``sparse.ply`` and the trajectory are still written.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ log = logging.getLogger(__name__)
 VERSION = 1
 
 
-def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path | None, out_dir: str | Path,
+def export_stage(cfg: ExportConfig, fuse_dir: str | Path | None, refine_dir: str | Path | None, out_dir: str | Path,
                  frames=None) -> dict:
     import open3d as o3d
 
@@ -45,21 +47,28 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path
     from .plan import write_plan
 
     cfg.validate()
-    fuse_dir = Path(fuse_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    mesh_path = fuse_dir / "mesh.ply"
-    if not mesh_path.is_file():
-        raise InputError(mesh_path, "no fused mesh (run the fuse stage first)")
-    site_file = fuse_dir / "site_from_world.txt"
-    site_from_world = np.loadtxt(site_file).reshape(4, 4) if site_file.is_file() else None
+    if fuse_dir is None:  # no depth (monocular) or fusion off: the model, its images and the trajectory only
+        mesh_path = site_from_world = None
+        log.info("export: no fused mesh (no fuse stage): exporting the COLMAP model and the trajectory only")
+    else:
+        fuse_dir = Path(fuse_dir)
+        mesh_path = fuse_dir / "mesh.ply"
+        if not mesh_path.is_file():
+            raise InputError(mesh_path, "no fused mesh (run the fuse stage first)")
+        site_file = fuse_dir / "site_from_world.txt"
+        site_from_world = np.loadtxt(site_file).reshape(4, 4) if site_file.is_file() else None
     frame = "site" if site_from_world is not None else "world"
     refine_dir = Path(refine_dir) if refine_dir is not None else None
 
     traj = None
     if refine_dir is not None and (refine_dir / "trajectory.tum").is_file():
-        traj = Trajectory.read_tum(refine_dir / "trajectory.tum")
-        if site_from_world is not None:
+        traj = Trajectory.read_tum(refine_dir / "trajectory.tum", allow_empty=True)
+        if len(traj) == 0:
+            traj = None
+            log.warning("export: %s holds no pose; no trajectory exported", refine_dir / "trajectory.tum")
+        elif site_from_world is not None:
             traj = Trajectory(traj.timestamps, np.einsum("ij,njk->nik", site_from_world, traj.world_from_cam))
     if site_from_world is not None:
         up = np.array([0.0, 0.0, 1.0])
@@ -67,21 +76,24 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path
         up = -down_hint(traj.world_from_cam)
     else:
         up = np.array([0.0, 0.0, 1.0])
-        log.warning("export: no trajectory and no site frame; taking +z as up for the plan and GLB")
+        if mesh_path is not None:
+            log.warning("export: no trajectory and no site frame; taking +z as up for the plan and GLB")
 
     files: list[str] = []
-    formats = tuple(f.lower() for f in cfg.mesh_formats)
+    formats = tuple(f.lower() for f in cfg.mesh_formats) if mesh_path is not None else ()
     glb_T = gltf_from_up(up) if cfg.glb_y_up else None
-    files += export_mesh(mesh_path, out_dir, formats, "mesh", glb_transform=glb_T)
-    if (fuse_dir / "mesh_decimated.ply").is_file():
-        files += export_mesh(fuse_dir / "mesh_decimated.ply", out_dir, formats, "mesh_decimated", glb_transform=glb_T)
-    out: dict = {"frame": frame, "up": up.round(6).tolist()}
+    if mesh_path is not None:
+        files += export_mesh(mesh_path, out_dir, formats, "mesh", glb_transform=glb_T)
+        if (fuse_dir / "mesh_decimated.ply").is_file():
+            files += export_mesh(fuse_dir / "mesh_decimated.ply", out_dir, formats, "mesh_decimated",
+                                 glb_transform=glb_T)
+    out: dict = {"frame": frame, "up": up.round(6).tolist(), "mesh": mesh_path is not None}
     if "glb" in formats:
         attrs = glb_attributes(out_dir / "mesh.glb")
         out["glb_has_color"] = bool(attrs) and all("COLOR_0" in a for a in attrs)
         if not out["glb_has_color"]:
             log.warning("mesh.glb carries no COLOR_0 (the fused mesh has no vertex colours?)")
-    if cfg.point_cloud and (fuse_dir / "pointcloud.ply").is_file():
+    if cfg.point_cloud and mesh_path is not None and (fuse_dir / "pointcloud.ply").is_file():
         shutil.copyfile(fuse_dir / "pointcloud.ply", out_dir / ".pointcloud.ply.tmp")
         (out_dir / ".pointcloud.ply.tmp").replace(out_dir / "pointcloud.ply")
         files.append("pointcloud.ply")
@@ -101,14 +113,17 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path, refine_dir: str | Path
             log.warning("export: no COLMAP model in %s; sparse/ not exported", refine_dir)
         if refine_dir is not None and (refine_dir / "sparse.ply").is_file():
             pcd = o3d.io.read_point_cloud(str(refine_dir / "sparse.ply"))
-            if site_from_world is not None:
-                pcd.transform(site_from_world)
-            write_point_cloud_atomic(pcd, out_dir / "sparse.ply")
-            files.append("sparse.ply")
+            if not pcd.has_points():
+                log.warning("export: %s holds no point; sparse.ply not exported", refine_dir / "sparse.ply")
+            else:
+                if site_from_world is not None:
+                    pcd.transform(site_from_world)
+                write_point_cloud_atomic(pcd, out_dir / "sparse.ply")
+                files.append("sparse.ply")
     if traj is not None:
         traj.write_tum(out_dir / "trajectory.tum", header=f"refined trajectory, {frame} frame (the mesh's)")
         files.append("trajectory.tum")
-    if cfg.plan_view:
+    if cfg.plan_view and mesh_path is not None:
         info = write_plan(mesh_path, out_dir / "plan.png", cfg.plan_px_per_m, cfg.plan_shading, up=up,
                           max_px=cfg.plan_max_px, trajectory_xyz=traj.positions_xyz if (traj is not None and cfg.plan_trajectory) else None,
                           cut_height_m=cfg.plan_cut_height_m or None, title=f"{frame} frame")

@@ -682,7 +682,10 @@ def _pass_through(track_dir: Path, out_dir: Path, n_kf: int, t0: float) -> dict:
     reason = f"only {n_kf} keyframe(s) in {track_dir / 'tracks.npz'}: nothing to refine, VO poses kept"
     log.warning("refine: %s", reason)
     src = track_dir / "trajectory.tum"
-    traj = Trajectory.read_tum(src) if src.is_file() and src.stat().st_size > 0 else None
+    traj = Trajectory.read_tum(src, allow_empty=True) if src.is_file() and src.stat().st_size > 0 else None
+    if traj is not None and len(traj) == 0:
+        traj = None
+        reason += " (no frame has a pose: tracking never started)"
     try:
         lines = [ln for ln in src.read_text().splitlines() if ln.strip() and not ln.startswith("#")] if traj is None else []
     except OSError:

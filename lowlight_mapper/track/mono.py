@@ -214,7 +214,9 @@ class MonoTracker(TrackerBase):
                     self.mark_lost()
                     return done("lost", None)
                 base = np.eye(4) if self.last_pose is None else self.last_pose
-                self.segment += 1
+                self._abandon_reference()
+                if self.segment < 0 or (self.keyframes and self.keyframes[-1].segment == self.segment):
+                    self.segment += 1  # a reference that never started leaves its segment number to the next
                 self.ref = (index, timestamp, ids.copy(), uv.copy(), grey, base)
                 self.pending = []
                 self.lost_count = 0
@@ -271,6 +273,19 @@ class MonoTracker(TrackerBase):
             self._triangulate_new(kf)
         return done(status, pose.copy(), keyframe=is_kf, inliers=n_in,
                     parallax=par if np.isfinite(par) else -1.0, source=source)
+
+    def _abandon_reference(self) -> None:
+        """A reference frame whose two-view start never came has no pose: it reads ``lost``."""
+        r = getattr(self, "_ref_result", None)
+        if r is not None and not self.initialised and not r.keyframe:
+            r.world_from_cam = None
+            r.status = "lost"
+        self._ref_result = None
+
+    def finalise(self, results: list[FrameResult]) -> list[FrameResult]:
+        """End of the recording: a pending reference (no start yet) gets no pose."""
+        self._abandon_reference()
+        return results
 
     def _new_segment(self) -> None:
         log.info("monocular tracking lost for %d frames: a new segment starts (with a new scale)", self.lost_count)
