@@ -87,6 +87,8 @@ def colmap_peer(frames: list[tuple[int, float, np.ndarray]], intr, work: Path, s
     import cv2
     import pycolmap
 
+    from ..refine.incremental import colmap_log_quiet
+
     if work.exists():
         shutil.rmtree(work)
     img_dir = work / "images"
@@ -102,14 +104,15 @@ def colmap_peer(frames: list[tuple[int, float, np.ndarray]], intr, work: Path, s
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
     reader.camera_params = f"{intr.fx},{intr.fy},{intr.cx},{intr.cy}"
-    pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                              device=pycolmap.Device.cpu)
-    pycolmap.match_sequential(db, device=pycolmap.Device.cpu)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.ba_refine_focal_length = False
     opts.ba_refine_extra_params = False
     (work / "sparse").mkdir()
-    recs = pycolmap.incremental_mapping(db, img_dir, work / "sparse", opts)
+    with colmap_log_quiet():  # COLMAP's per-image log lines only at -vv
+        pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(db, device=pycolmap.Device.cpu)
+        recs = pycolmap.incremental_mapping(db, img_dir, work / "sparse", opts)
     secs = time.perf_counter() - t0
     if not recs:
         return Trajectory(np.zeros(0), np.zeros((0, 4, 4))), {"images": len(use), "registered": 0, "seconds": secs}

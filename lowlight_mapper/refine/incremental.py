@@ -20,6 +20,7 @@ adjustment.
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,21 @@ def write_database(path: Path, data: TrackData, loops: list[Loop], min_matches: 
     return n
 
 
+@contextmanager
+def colmap_log_quiet():
+    """COLMAP's own (glog) log lines only at DEBUG: the incremental mapper writes ~5 lines per image it registers to
+    stderr, hundreds in a run. Errors still show."""
+    import pycolmap
+
+    old = pycolmap.logging.minloglevel
+    if not log.isEnabledFor(logging.DEBUG):
+        pycolmap.logging.minloglevel = 2  # glog: 0 INFO, 1 WARNING, 2 ERROR
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
 def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndarray, loops: list[Loop], ref: int,
                               placed: set[int], work_dir: Path | None) -> tuple[dict, int, dict]:
     """Run pycolmap's incremental mapper.
@@ -226,7 +242,9 @@ def incremental_mapping_merge(cfg: RefineConfig, data: TrackData, poses: np.ndar
         opts.random_seed = 0
         opts.extract_colors = False  # the database has no image files
         opts.mapper.init_min_tri_angle = 4.0  # keyframes of a walk: short baselines
-        recs = pycolmap.incremental_mapping(str(work_dir / "database.db"), str(work_dir), str(work_dir / "models"), opts)
+        with colmap_log_quiet():
+            recs = pycolmap.incremental_mapping(str(work_dir / "database.db"), str(work_dir), str(work_dir / "models"),
+                                                opts)
     finally:
         if tmp is not None:
             tmp.cleanup()
