@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from lowlight_mapper.geometry import umeyama
+from lowlight_mapper.geometry import invert_pose, umeyama
 from lowlight_mapper.track.config import TrackConfig
 from lowlight_mapper.track.mono import MonoTracker, triangulate
 from lowlight_mapper.track.synthetic import as_sequence, render_sequence
+from lowlight_mapper.track.vo import reprojection_errors
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def test_mono_recovers_trajectory_up_to_scale(scene):
     assert len(idx) == len(frames)  # the frames before the two-view start were filled in
     assert all(r.status == "tracked" for r in res[1:])
     assert path > 0.4
-    assert ate < 0.025 * path  # measured 1.5 % of the path after Sim(3) alignment
+    assert ate < 0.025 * path  # measured 0.5 % of the path after Sim(3) alignment (0.3 % without the local BA)
     assert len(tr.keyframes) >= 3 and len(tr.map_xyz) > 50
     assert "arbitrary" in tr.scale_note
 
@@ -132,3 +133,67 @@ def test_mono_start_is_relaxed_once_the_reference_loses_half_its_tracks(keep, st
         R_err = ref_from_cur[:3, :3].T @ np.linalg.inv(cur_from_ref)[:3, :3]
         assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 0.6  # measured 0.38 (6 degrees turned)
         assert len(tr.map_xyz) >= TrackConfig().mono_init_relaxed_points
+
+
+def _forward_turning_walk(n: int = 48, step_m: float = 0.025, yaw_deg: float = 1.5, seed: int = 0):
+    """A walk that turns while it moves forward (the demo site's: 1.5 degrees and 2.5 cm a frame) in a 10 m room:
+    the walls are far, new points reach the 2-degree triangulation angle slowly and the tracks leave the view."""
+    from lowlight_mapper.geometry import make_pose, so3_exp
+    from lowlight_mapper.track.synthetic import TexturedRoom, default_intrinsics
+
+    room = TexturedRoom(size=(10.0, 3.0, 10.0), seed=seed)
+    intr = default_intrinsics(320, 240)
+    pos, frames = np.array([0.0, 0.0, -0.6]), []
+    for i in range(n):
+        R = so3_exp([0.0, np.radians(yaw_deg * i), 0.0])
+        frames.append(room.render(intr, make_pose(R, pos.copy()), 1))
+        pos = pos + R[:, 2] * step_m
+    return intr, frames
+
+
+def test_mono_local_ba_keeps_a_forward_turning_walk_in_one_segment():
+    """The local bundle adjustment (default on) admits 1-degree points and refines them: every frame of the walk
+    is tracked in one segment. Without it (and its 1-degree points) the map thins out (30 points) and the walk is
+    lost from frame 41 on (it restarted in a second segment at frame 52 of a longer walk)."""
+    intr, frames = _forward_turning_walk()
+    assert TrackConfig().mono_local_ba
+    tr = MonoTracker(TrackConfig(), intr)
+    res = [tr.process(i, i / 30.0, f.grey_u8, None) for i, f in enumerate(frames)]
+    ate, path, idx = _sim3_ate(res, frames)
+    assert len(idx) == len(frames) and all(r.status == "tracked" for r in res[1:])
+    assert {r.segment for r in res} == {0}
+    assert ate < 0.035 * path  # measured 2.5 % of the 1.2 m path
+    assert len(tr.map_xyz) > 100  # measured 148
+    off = MonoTracker(TrackConfig(mono_local_ba=False), intr)
+    res_off = [off.process(i, i / 30.0, f.grey_u8, None) for i, f in enumerate(frames)]
+    assert sum(r.status == "lost" for r in res_off) >= 5  # measured 7 (frames 41-47)
+
+
+def test_mono_local_ba_holds_the_oldest_two_keyframes_and_refines_the_rest(scene):
+    """After a local bundle adjustment the two oldest keyframes of the window keep their poses exactly (gauge and
+    scale), the map points of the window reproject within 2 x ransac_threshold_px in every window keyframe."""
+    intr, frames = scene
+    tr = MonoTracker(TrackConfig(mono_local_ba=True), intr)
+    for i, f in enumerate(frames):
+        tr.process(i, i / 30.0, f.grey_u8, None)
+    win = tr.recent_keyframes(TrackConfig().mono_ba_keyframes)[::-1]
+    assert len(win) >= 3
+    before = [kf.world_from_cam.copy() for kf in win]
+    out = tr._local_ba()
+    assert out is not None and out["points"] > 150  # measured 214 points in a window of 4 keyframes, 0 dropped
+    np.testing.assert_array_equal(win[0].world_from_cam, before[0])
+    np.testing.assert_array_equal(win[1].world_from_cam, before[1])
+    assert not np.array_equal(win[-1].world_from_cam, before[-1])  # the others move
+    for kf in win:
+        sel = [k for k, t in enumerate(kf.ids.tolist()) if t in tr.map_xyz]
+        X = np.stack([tr.map_xyz[int(kf.ids[k])] for k in sel])
+        e = reprojection_errors(tr.K, invert_pose(kf.world_from_cam), X, kf.uv[sel])
+        assert np.median(e) < 0.4 and np.mean(e < 2 * TrackConfig().ransac_threshold_px) > 0.9  # 0.05-0.16 px, all
+
+
+@pytest.mark.parametrize("bad", [dict(mono_ba_keyframes=2), dict(mono_ba_iterations=0), dict(mono_ba_loss_px=0.0),
+                                 dict(mono_ba_min_angle_deg=0.0)])
+def test_mono_ba_config_is_validated(bad):
+    TrackConfig().validate()
+    with pytest.raises(ValueError):
+        TrackConfig(**bad).validate()

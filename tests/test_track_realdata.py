@@ -74,6 +74,8 @@ def test_euroc_mono_tracks_the_excerpt(shared_data):
     tr = make_tracker(TrackConfig(), seq.intrinsics, "mono")
     res = run_tracker(tr, sequence_frames(seq, None, use_depth=False))
     assert len(res) == len(seq)
-    assert res[0].status == "new_segment"
+    # 1.7 cm of motion never gives the two-view start: no frame gets a pose (the waiting reference frame 0 reads
+    # lost; it used to keep a made-up identity pose)
+    assert all(r.world_from_cam is None for r in res) and res[0].status == "lost"
     assert all(r.corners > 100 for r in res)  # 200 corners kept alive on real grey images
     assert np.median([r.tracked for r in res[1:]]) > 180

@@ -71,6 +71,19 @@ class TrackConfig:
     # every ~15 frames (the demo site: 43 % of its frames posed; docs/notes/track.md, Session 9)
     mono_init_relaxed_points: int = 40
     mono_init_relaxed_angle_deg: float = 1.0
+    # monocular local bundle adjustment after each keyframe (pycolmap, in memory): the last mono_ba_keyframes
+    # keyframes of the segment and the map points they see twice or more, the oldest two keyframes held fixed
+    # (gauge and scale); Cauchy loss of mono_ba_loss_px, at most mono_ba_iterations; points that then reproject
+    # worse than 2 x ransac_threshold_px in a window keyframe are dropped. With it, new points are admitted from
+    # mono_ba_min_angle_deg (they are refined as observations accumulate). The demo site in mono: 65-74 % of the
+    # frames posed in 4-5 segments -> 98-100 % in one; kitchens' VO and refined ATE lower (docs/notes/track.md,
+    # Session 9 (monoh)); 5-17 ms CPU per keyframe on the shared 2-core VM (thread time, it doubles with the load;
+    # mono_ba_iterations=5 saves ~25 % of it). false: the tracker before (points frozen at 2 degrees)
+    mono_local_ba: bool = True
+    mono_ba_keyframes: int = 6
+    mono_ba_iterations: int = 10
+    mono_ba_loss_px: float = 1.0
+    mono_ba_min_angle_deg: float = 1.0
     # write stats.png: null (default) = the `track` command writes it, a pipeline run does not (its report.html
     # has the same plot; matplotlib then stays out of the mapping time: ~0.5 s of CPU); true / false: always / never
     stats_plot: Optional[bool] = None
@@ -113,3 +126,9 @@ class TrackConfig:
             raise ValueError(f"icp_method must be projective or open3d, got {self.icp_method!r}")
         if self.local_map_keyframes < 1 or self.reloc_keyframes < 1:
             raise ValueError("local_map_keyframes and reloc_keyframes must be >= 1")
+        if self.mono_ba_keyframes < 3:
+            raise ValueError(f"mono_ba_keyframes must be >= 3 (two are held fixed), got {self.mono_ba_keyframes}")
+        if self.mono_ba_iterations < 1 or self.mono_ba_loss_px <= 0:
+            raise ValueError("mono_ba_iterations must be >= 1 and mono_ba_loss_px > 0")
+        if not 0.0 < self.mono_ba_min_angle_deg < 90.0:
+            raise ValueError(f"mono_ba_min_angle_deg must be in (0, 90), got {self.mono_ba_min_angle_deg}")

@@ -14,7 +14,12 @@ median depth of the first points is 1, and it is said so in the log and in the o
    until then, ``tracked`` after).
 2. Tracking: PnP RANSAC (seeded) + motion prior + LM on the tracks that carry a map point.
 3. Keyframes (parallax / tracked share): tracks without a point are triangulated between the
-   current keyframe and the oldest recent keyframe that saw them.
+   current keyframe and the oldest recent keyframe that saw them (under ``mono_ba_min_angle_deg``
+   with the local bundle adjustment, else ``mono_min_angle_deg``); then, with ``mono_local_ba``,
+   a local bundle adjustment (pycolmap, in memory) over the last ``mono_ba_keyframes`` keyframes
+   and the points they see twice or more, the oldest two keyframes held fixed (gauge and scale):
+   poses of the other keyframes (their rows in the trajectory too) and points refined, points that
+   still reproject worse than 2 x ``ransac_threshold_px`` in a window keyframe dropped.
 4. Loss: relocalisation against recent keyframes (LK from their images + PnP), then after
    ``lost_frames_new_segment`` frames a new segment with a new two-view start (a new scale).
 """
@@ -101,7 +106,8 @@ class MonoTracker(TrackerBase):
             uv_b = kf.uv[[p[1] for p in pairs]]
             uv_a = ok_kf.uv[[p[2] for p in pairs]]
             X, good = triangulate(self.K, invert_pose(ok_kf.world_from_cam), cfw_b, uv_a, uv_b,
-                                  2.0 * cfg.ransac_threshold_px, cfg.mono_min_angle_deg)
+                                  2.0 * cfg.ransac_threshold_px,
+                                  cfg.mono_ba_min_angle_deg if cfg.mono_local_ba else cfg.mono_min_angle_deg)
             for t, x, g in zip(ids.tolist(), X, good):
                 if g:
                     self.map_xyz[t] = x
@@ -117,6 +123,96 @@ class MonoTracker(TrackerBase):
             del self.map_kf[t]
         self.release_images(max(cfg.reloc_keyframes, 2))
         return added
+
+    def _local_ba(self) -> dict | None:
+        """Local bundle adjustment over the last ``mono_ba_keyframes`` keyframes of the segment (the oldest two
+        fixed) and the map points they see at least twice; poses, points and the keyframes' ``xyz`` updated,
+        points that still reproject badly dropped. Returns numbers for the log, None when nothing ran."""
+        import pycolmap
+
+        cfg = self.cfg
+        win = self.recent_keyframes(cfg.mono_ba_keyframes)[::-1]  # oldest first
+        if len(win) < 3:
+            return None
+        mx = self.map_xyz
+        obs: dict[int, list[tuple[int, int]]] = {}
+        kps, kp_ids = [], []  # per window keyframe: its keypoints (the tracks with a map point) and their ids
+        for j, kf in enumerate(win):
+            ids = kf.ids.tolist()
+            sel = [i for i, t in enumerate(ids) if t in mx]
+            kps.append(np.ascontiguousarray(kf.uv[sel], np.float64).reshape(-1, 2))
+            kp_ids.append([ids[i] for i in sel])
+            for p2d, t in enumerate(kp_ids[-1]):
+                obs.setdefault(t, []).append((j + 1, p2d))
+        tids = [t for t, els in obs.items() if len(els) >= 2]
+        if len(tids) < 10:
+            return None
+        rec = pycolmap.Reconstruction()
+        intr = self.intr
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=int(intr.width),
+                                                        height=int(intr.height),
+                                                        params=[intr.fx, intr.fy, intr.cx, intr.cy], camera_id=1))
+        for j, kf in enumerate(win):
+            img = pycolmap.Image(name=f"{j}", keypoints=kps[j], camera_id=1, image_id=j + 1)
+            rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(invert_pose(kf.world_from_cam)[:3, :4]))
+        pid_of = {}
+        for t in tids:
+            track = pycolmap.Track()
+            for iid, p2d in obs[t]:
+                track.add_element(iid, p2d)
+            pid_of[t] = rec.add_point3D(mx[t], track)
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = False
+        opts.refine_principal_point = False
+        opts.refine_extra_params = False
+        opts.print_summary = False
+        opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        opts.ceres.loss_function_scale = cfg.mono_ba_loss_px
+        opts.ceres.solver_options.max_num_iterations = cfg.mono_ba_iterations
+        opts.ceres.solver_options.num_threads = 1
+        conf = pycolmap.BundleAdjustmentConfig()
+        for j in range(len(win)):
+            conf.add_image(j + 1)
+        conf.set_constant_cam_intrinsics(1)
+        conf.set_constant_rig_from_world_pose(rec.image(1).frame_id)
+        conf.set_constant_rig_from_world_pose(rec.image(2).frame_id)
+        try:
+            pycolmap.create_default_bundle_adjuster(opts, conf, rec).solve()
+        except (RuntimeError, ValueError) as e:  # the tracker never raises for a bad frame: keep the poses
+            log.warning("monocular local bundle adjustment failed (%s); poses kept", e)
+            return None
+        cfws = []
+        for j in range(len(win)):
+            cfw = np.eye(4)
+            cfw[:3, :4] = rec.image(j + 1).cam_from_world().matrix()
+            cfws.append(cfw)
+        if not all(np.isfinite(c).all() for c in cfws):
+            log.warning("monocular local bundle adjustment gave non-finite poses; poses kept")
+            return None
+        for j in range(2, len(win)):
+            win[j].world_from_cam = invert_pose(cfws[j])
+        # every observation's reprojection error after the adjustment (per image, vectorised)
+        X = np.array([rec.point3D(pid_of[t]).xyz for t in tids], np.float64).reshape(-1, 3)
+        bad = ~np.isfinite(X).all(axis=1)
+        k_of = {t: k for k, t in enumerate(tids)}
+        for j in range(len(win)):
+            ks = np.array([k_of.get(t, -1) for t in kp_ids[j]], np.int64)
+            m = ks >= 0
+            err = reprojection_errors(self.K, cfws[j], X[ks[m]], kps[j][m])
+            bad[ks[m][~(err < 2.0 * cfg.ransac_threshold_px)]] = True
+        for k, t in enumerate(tids):
+            if bad[k]:
+                del mx[t]
+                del self.map_kf[t]
+            else:
+                mx[t] = X[k]
+        dropped = int(bad.sum())
+        for kf in win:
+            kf.extra["xyz"] = {t: mx[t] for t in kf.ids.tolist() if t in mx}
+            r = kf.extra.get("result")
+            if r is not None and r.world_from_cam is not None:
+                r.world_from_cam = kf.world_from_cam.copy()
+        return {"keyframes": len(win), "points": len(tids), "dropped": dropped}
 
     def _correspondences(self, ids, uv):
         sel = np.array([i for i, t in enumerate(ids.tolist()) if t in self.map_xyz], np.int64)
@@ -268,11 +364,21 @@ class MonoTracker(TrackerBase):
         ids, uv = self.fe.ids, self.fe.uv
         par, share = self.parallax(ids, uv)
         is_kf = status == "relocalised" or par > cfg.keyframe_parallax_px or share < cfg.keyframe_min_tracked
+        kf = None
         if is_kf:
             kf = self._add_keyframe(index, timestamp, pose, ids, uv, grey)
             self._triangulate_new(kf)
-        return done(status, pose.copy(), keyframe=is_kf, inliers=n_in,
-                    parallax=par if np.isfinite(par) else -1.0, source=source)
+            ba = self._local_ba() if cfg.mono_local_ba else None
+            if ba is not None:
+                log.debug("local BA at frame %d: %d keyframes, %d points, %d dropped", index, ba["keyframes"],
+                          ba["points"], ba["dropped"])
+                pose = kf.world_from_cam.copy()
+                self.last_pose = pose
+        r = done(status, pose.copy(), keyframe=is_kf, inliers=n_in,
+                 parallax=par if np.isfinite(par) else -1.0, source=source)
+        if kf is not None:
+            kf.extra["result"] = r
+        return r
 
     def _abandon_reference(self) -> None:
         """A reference frame whose two-view start never came has no pose: it reads ``lost``."""
