@@ -299,3 +299,28 @@ def test_loop_features_described_ahead_change_nothing(tmp_path, monkeypatch, cap
     assert res_a["loops_found"] == res_b["loops_found"] and res_a["loops_found"] >= 3
     for f in ("trajectory.tum", "loops.txt", "sparse/images.bin", "sparse/points3D.bin", "sparse.ply"):
         assert (tmp_path / "ahead" / f).read_bytes() == (tmp_path / "inline" / f).read_bytes(), f
+
+
+def test_incremental_mapper_skipped_when_nothing_links_the_segments(monkeypatch):
+    """The mapper's database holds KLT and loop matches only: when no track spans two segments (the front end
+    restarts its tracks after a loss) and no loop joins them, the mapper cannot join them either, and is not run
+    (a 2-segment monocular video spent 30 s in it for nothing)."""
+    import dataclasses
+
+    from lowlight_mapper.refine import incremental
+
+    syn = make_synthetic_track(n_frames=150, mode="rgbd", seed=5, breaks=(75,))
+    data = syn.data
+    assert incremental._segments_linked(data, [])  # the generator keeps tracks alive across the break
+    second = data.kf_segment[data.obs_kf] == data.kf_segment.max()
+    cut = dataclasses.replace(data, obs_track=np.where(second, data.obs_track + 10 ** 6, data.obs_track))
+    assert not incremental._segments_linked(cut, [])
+    calls = []
+    monkeypatch.setattr(incremental, "incremental_mapping_merge", lambda *a, **k: calls.append(1) or ({}, 0, {}))
+    _, info, _ = incremental.merge_segments(RefineConfig(), cut, cut.kf_world_from_cam, None, None)
+    assert calls == [] and info["incremental"].startswith("skipped")
+    assert info["segments_unconnected"] == 1
+    incremental.merge_segments(RefineConfig(incremental="always"), cut, cut.kf_world_from_cam, None, None)
+    assert calls == [1]  # asked for, it still runs
+    incremental.merge_segments(RefineConfig(), data, data.kf_world_from_cam, None, None)
+    assert calls == [1, 1]  # linked by tracks: it runs

@@ -93,7 +93,12 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
         info["segments_merged"] += 1
         log.info("segment %d joined to segment %d by loop %d-%d (%d inliers, scale %.3f)", moving,
                  sa if moving == sb else sb, best.kf_a, best.kf_b, best.inliers, s)
-    if cfg.incremental == "always" or len(placed) < len(segs):
+    if cfg.incremental != "always" and len(placed) < len(segs) and not _segments_linked(data, loops):
+        # the mapper's database holds KLT matches (within a segment unless a track spans two) and the loops'
+        # matches: with neither between segments no model can join them (it took 30 s for nothing on a video)
+        log.info("incremental mapping skipped: no track or loop match links the segments")
+        info["incremental"] = "skipped: no matches between segments"
+    elif cfg.incremental == "always" or len(placed) < len(segs):
         try:
             moved, n_reg, mapped_poses = incremental_mapping_merge(cfg, data, poses, loops, ref, placed, work_dir)
         except Exception as e:  # the mapper is a fallback; the loops' placement stands
@@ -126,6 +131,16 @@ def merge_segments(cfg: RefineConfig, data: TrackData, kf_poses: np.ndarray, loa
         info["segments_unconnected"] += 1
     used = loop_edges_consistent(loops, poses)
     return poses, info, used
+
+
+def _segments_linked(data: TrackData, loops: list[Loop]) -> bool:
+    """Whether a KLT track or a loop's matches join keyframes of two different segments."""
+    if any(data.kf_segment[lp.kf_a] != data.kf_segment[lp.kf_b] for lp in loops):
+        return True
+    seg = data.kf_segment[data.obs_kf]
+    o = np.lexsort((seg, data.obs_track))
+    t, sg = data.obs_track[o], seg[o]
+    return bool(np.any((t[1:] == t[:-1]) & (sg[1:] != sg[:-1])))
 
 
 def _scale_ratio(lp: Loop, data: TrackData, depth_at: SparseDepth, moving_is_b: bool) -> float:
