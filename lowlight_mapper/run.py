@@ -151,7 +151,7 @@ class RunDir:
                 pid = int(p.name.rsplit("-", 1)[1])
             except ValueError:
                 pid = -1
-            if not locked and pid > 0 and pid != os.getpid() and _pid_alive(pid):
+            if not locked and pid > 0 and pid != os.getpid() and pid_alive(pid):
                 continue
             if ".old-" in p.name:
                 # killed between moving the old folder aside and moving the new one in
@@ -342,7 +342,8 @@ def _flat(d: Any, prefix: str = "") -> list[tuple[str, Any]]:
     return [(prefix, d)]
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (one of another user counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -90,13 +90,16 @@ def test_depth_of_wrong_size(tmp_path, capsys):
 def test_missing_intrinsics(tmp_path, capsys):
     out = write_sequence(_frames(), tmp_path / "tum", "tum", K)
     (out / "camera.yaml").unlink()
-    one_line_error(capsys, ["info", str(out)], "carry no intrinsics", "camera.fx")
+    one_line_error(capsys, ["convert", str(out), str(tmp_path / "o.bag")], "carry no intrinsics", "camera.fx")
     rc, o, e = run_cli(capsys, "info", str(out), "--set", "camera.fx=30")
     assert rc == 0 and "fx 30.000" in o
+    # info still shows the rest (session 9): frames and size are what one needs to choose the intrinsics
+    rc, o, e = run_cli(capsys, "info", str(out))
+    assert rc == 0 and "none in the recording" in o and "32x24" in o
     folder = tmp_path / "imgs"
     folder.mkdir()
     cv2.imwrite(str(folder / "a.png"), np.zeros((8, 8), np.uint8))
-    one_line_error(capsys, ["info", str(folder)], "carry no intrinsics")
+    one_line_error(capsys, ["track", str(folder), "--out", str(tmp_path / "trk")], "carry no intrinsics")
 
 
 def test_bad_trajectories(tmp_path, capsys):

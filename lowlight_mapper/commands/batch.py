@@ -42,6 +42,9 @@ def run(args) -> int:
         else:
             print(f"  FAILED  {row['name']}: {row['error']}", flush=True)
 
+    from .common import check_output
+
+    check_output(args.out, "dir")
     print(f"batch: {len(args.recordings)} recordings -> {args.out}", flush=True)
     rows = run_batch(args.recordings, args.recipe, args.out, workers=args.workers, scheduler=args.scheduler,
                      overrides=args.overrides, from_stage=args.from_stage, force=args.force, on_result=show)

@@ -28,6 +28,7 @@ def run(args) -> int:
     from ..bench.common import write_tables
 
     log = logging.getLogger("lowlight_mapper.bench")
+    _check_args(args)
     suites = SUITES if args.suite == "all" else [args.suite]
     for s in suites:
         try:
@@ -42,3 +43,29 @@ def run(args) -> int:
         print(md.read_text())
         print(f"written {md} and {js}")
     return 0
+
+
+def _check_args(args) -> None:
+    """What a benchmark found wrong only at its end, or not at all, said before it starts.
+
+    ``--data /nope`` silently measured the default shared data instead; ``--methods bogus`` wrote an
+    empty table with exit code 0; an unwritable ``--out`` failed after the whole benchmark had run.
+    """
+    from pathlib import Path
+
+    from ..enhance.config import METHODS
+    from ..errors import ConfigError, InputError
+    from .common import check_output
+
+    if args.data is not None and not Path(args.data).is_dir():
+        raise InputError(args.data, "no such data folder (--data)")
+    if args.methods is not None:
+        bad = [m for m in args.methods if m not in METHODS]
+        if bad or not args.methods:
+            raise ConfigError(f"--methods: unknown {', '.join(map(repr, bad)) or '(none given)'} "
+                              f"(one or more of {', '.join(METHODS)})")
+    for name in ("seeds", "frames"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            raise ConfigError(f"--{name} must be >= 1, got {v}")
+    check_output(args.out, "dir")

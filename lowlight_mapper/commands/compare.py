@@ -29,6 +29,9 @@ def run(args) -> int:
 
     if args.threshold <= 0:
         raise ConfigError("--threshold must be > 0")
+    from .common import check_output
+
+    check_output(args.out, "dir")
     a = read_mesh(args.mesh_a)
     b = read_mesh(args.mesh_b)
     summary, sd, _ = compare_meshes(a, b, threshold=args.threshold, icp=args.icp, max_distance=args.max_distance,

@@ -32,6 +32,11 @@ def run(args) -> int:
     from ..io.write import write_sequence
     from .common import load_recipe_from_args
 
+    from ..errors import ConfigError
+
+    for flag, v in (("--rate", args.rate), ("--depth-scale", args.depth_scale)):
+        if v is not None and not v > 0:  # 0 was taken as "unset", a negative value written as it is
+            raise ConfigError(f"{flag} must be > 0, got {v:g}")
     src, dst = Path(args.input), Path(args.output)
     fmt = args.fmt or ("bag" if dst.suffix.lower() == ".bag" else None)
     if fmt is None:
@@ -44,6 +49,12 @@ def run(args) -> int:
             pass
     if dst.resolve() == src.resolve():
         raise InputError(dst, "output is the input")
+    from .common import check_output
+
+    if not (args.overwrite and dst.exists()):
+        check_output(dst, "file" if fmt == "bag" else "dir")
+    else:
+        check_output(dst.parent, "dir")
     recipe = load_recipe_from_args(args)
     t0 = time.perf_counter()
     with open_sequence(src, recipe) as seq:

@@ -92,8 +92,11 @@ def run(args) -> int:
     from ..synth.darken import darken_sequence
     from .common import load_recipe_from_args
 
+    from .common import check_output
+
     params = params_from_args(args)
     recipe = load_recipe_from_args(args)
+    check_output(args.output, "file" if (args.fmt == "bag" or Path(args.output).suffix.lower() == ".bag") else "dir")
     t0 = time.perf_counter()
     with open_sequence(args.input, recipe) as seq:
         out = darken_sequence(seq, Path(args.output), params, fmt=args.fmt, overwrite=args.overwrite)

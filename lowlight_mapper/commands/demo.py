@@ -52,6 +52,9 @@ def run(args) -> int:
         raise ConfigError(f"--frames {args.frames}: the demo needs at least 30 frames")
     log = logging.getLogger("lowlight_mapper.commands.demo")
     out = Path(args.out)
+    from .common import check_output
+
+    check_output(out, "dir")
     out.mkdir(parents=True, exist_ok=True)
     bag = out / "site.bag"
     t0 = time.perf_counter()

@@ -9,8 +9,10 @@ from .common import add_recipe_args
 def register(sub) -> None:
     p = sub.add_parser("enhance", help="enhance dark frames: a photo, a folder of photos or a recording",
                        description="Enhance IN into OUT. A photo gives a photo; a folder of photos a folder "
-                                   "with the same names; a recording (EuRoC, TUM, 7-Scenes, bag) a recording of "
-                                   "the same kind with enhanced images (depth, poses, calibration unchanged).")
+                                   "with the same names; a recording (TUM, 7-Scenes, bag) a recording of "
+                                   "the same kind with enhanced images (depth, poses, calibration unchanged). "
+                                   "EuRoC folders and videos cannot be written back as such: give --format "
+                                   "tum|bag|7scenes for them.")
     p.add_argument("input", help="photo, folder of photos, or recording")
     p.add_argument("output", help="output photo / folder / recording (must not exist inside the input)")
     p.add_argument("--method", choices=METHODS, default=None,
@@ -20,7 +22,8 @@ def register(sub) -> None:
     p.add_argument("--weights", default=None, help="UVLE-Net (or Zero-DCE) weights file; default: shipped weights")
     p.add_argument("--temporal-smoothing", type=float, default=None, help="0..1 smoothing of the maps over frames")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None)
-    p.add_argument("--format", dest="fmt", default=None, help="output format of a recording (default: the input's)")
+    p.add_argument("--format", dest="fmt", choices=["bag", "tum", "7scenes"], default=None,
+                   help="output format of a recording (default: the input's; needed for EuRoC and videos)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     add_recipe_args(p)
     p.set_defaults(func=run)
@@ -49,8 +52,50 @@ def run(args) -> int:
     src, dst = Path(args.input), Path(args.output)
     if not src.exists():
         raise InputError(src, "no such file or folder")
+    _check_output(src, dst, args.fmt, recipe, args.force)
     summary = enhance_path(cfg, src, dst, recipe=recipe, fmt=args.fmt, force=args.force)
     print(f"{summary['kind']}: {summary['frames']} frame(s) enhanced with {cfg.method} -> {summary['output']} "
           f"(mean grey {summary['raw_mean']:.1f} -> {summary['enhanced_mean']:.1f}, "
           f"{summary['ms_per_frame']:.1f} ms/frame)")
     return 0
+
+
+PHOTO_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def _check_output(src, dst, fmt, recipe, force: bool = False) -> None:
+    """What ``enhance`` would fail on only after the work (or with a misleading message), said first.
+
+    A photo to a name without an image extension used to end in "unexpected error: OpenCV ... could
+    not find a writer"; a photo into a folder that does not exist in "could not write the image
+    (unknown extension?)"; a EuRoC folder or a video in "cannot write format 'euroc'" after reading it.
+    """
+    from ..errors import InputError
+    from .common import check_output
+
+    if src.is_file() and src.suffix.lower() in PHOTO_EXTS:
+        if dst.is_dir():
+            check_output(dst, "dir")
+            return
+        if dst.suffix.lower() not in PHOTO_EXTS:
+            raise InputError(dst, f"the enhanced photo needs an image extension ({', '.join(PHOTO_EXTS)}), "
+                                  "or give an existing folder")
+        check_output(dst, "file")
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        return
+    if fmt is None:
+        from ..io.open import detect_format
+
+        reader_fmt = getattr(getattr(recipe, "reader", None), "format", "auto")
+        try:
+            kind = detect_format(src) if reader_fmt in (None, "auto") else reader_fmt
+        except InputError:
+            kind = None  # the enhancer says what is wrong with it
+        if kind in ("euroc", "video"):
+            name = "EuRoC folders" if kind == "euroc" else "videos"
+            raise InputError(dst, f"{name} cannot be written back as such: give --format tum, bag or 7scenes")
+        fmt = "bag" if kind == "bag" else None
+    if force and dst.exists():
+        check_output(dst.parent, "dir")  # --force replaces it, whatever it is
+        return
+    check_output(dst, "file" if (fmt == "bag" or (src.is_file() and dst.suffix.lower() == ".bag")) else "dir")

@@ -76,6 +76,7 @@ def run(args) -> int:
     from .common import load_recipe_from_args
 
     recipe = load_recipe_from_args(args)
+    _check_outputs(args)
     ev = recipe.evaluate
     align = args.align or ev.align
     max_dt = args.max_dt if args.max_dt is not None else ev.max_dt
@@ -124,3 +125,19 @@ def run(args) -> int:
     if args.plot:
         print(f"wrote {args.plot}")
     return 0
+
+
+def _check_outputs(args) -> None:
+    """``--plot`` / ``--json`` checked before the work: ``--plot ate.xyz`` used to write PNG bytes under that
+    name, and an unwritable place failed after the evaluation naming a temporary file (``ate.png.tmp.png``)."""
+    from pathlib import Path
+
+    from ..errors import InputError
+    from .common import check_output
+
+    if args.plot:
+        if Path(args.plot).suffix.lower() != ".png":
+            raise InputError(args.plot, "the plot is written as PNG: give a name ending in .png")
+        check_output(args.plot, "file")
+    if args.json_out and args.json_out != "-":
+        check_output(args.json_out, "file")

@@ -40,6 +40,9 @@ def run(args) -> int:
         if not args.out:
             raise InputError(src, "not a run directory (no 40_fuse/); give --out")
         out = Path(args.out)
+    from .common import check_output
+
+    check_output(out, "dir")
     recipe = load_recipe(args.recipe, args.overrides)
     changes = {}
     if args.formats:

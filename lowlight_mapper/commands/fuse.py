@@ -56,6 +56,9 @@ def run(args) -> int:
             raise InputError(args.frames, "not a frame store (no index.csv)")
         frames = FrameStore(args.frames)
     out = Path(args.out)
+    from .common import check_output
+
+    check_output(out, "dir", not_inside=args.recording)
     with open_sequence(args.recording, recipe) as seq:
         res = fuse_stage(cfg, seq, traj, frames, out)
     print(f"fused {res['frames_integrated']} frames -> {out / 'mesh.ply'}: {res['triangles']} triangles, "

@@ -25,16 +25,34 @@ def _fmt_intr(k: dict) -> str:
 
 
 def run(args) -> int:
+    import dataclasses
     import json
 
+    from ..errors import InputError
     from ..io import open_sequence
     from .common import load_recipe_from_args
 
     recipe = load_recipe_from_args(args)
-    with open_sequence(args.recording, recipe) as seq:
+    no_intrinsics = False
+    try:
+        seq = open_sequence(args.recording, recipe)
+    except InputError as e:
+        # image folders, videos and TUM folders carry no intrinsics; info used to stop there, so a user
+        # could not even see the frame count and resolution needed to pick them
+        if "carry no intrinsics" not in e.problem:
+            raise
+        no_intrinsics = True
+        seq = open_sequence(args.recording, dataclasses.replace(
+            recipe, camera=dataclasses.replace(recipe.camera, fx=1.0, fy=None, cx=None, cy=None, dist=None)))
+    with seq:
         info = seq.info()
         if seq.groundtruth is not None:
             info["groundtruth_path_length_m"] = round(seq.groundtruth.path_length(), 4)
+    if no_intrinsics:
+        info["intrinsics"] = None
+        for k in list((info.get("extra") or {})):
+            if isinstance(info["extra"][k], dict) and {"fx", "fy"} <= set(info["extra"][k]):
+                info["extra"][k] = None  # derived from the placeholder focal length
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -47,7 +65,8 @@ def run(args) -> int:
         ("duration", f"{info['duration_s']:.3f} s"),
         ("rate", f"{info['rate_hz']:.3f} Hz"),
         ("resolution", f"{w}x{h}"),
-        ("intrinsics", _fmt_intr(info["intrinsics"])),
+        ("intrinsics", _fmt_intr(info["intrinsics"]) if info["intrinsics"] else
+         "none in the recording: give them with --set camera.fx=... (fy, cx, cy) or a recipe's camera section"),
         ("depth scale", "-" if info["depth_scale"] is None else f"{info['depth_scale']:.9g} m/unit"),
         ("ground truth", (f"yes, {info['groundtruth_poses']} poses, path {info['groundtruth_path_length_m']:.3f} m"
                           if info["groundtruth"] else "no")),
@@ -56,6 +75,8 @@ def run(args) -> int:
     for k, v in (info.get("extra") or {}).items():
         if isinstance(v, dict) and {"fx", "fy"} <= set(v):
             v = _fmt_intr(v)
+        elif v is None and no_intrinsics:
+            continue
         rows.append((k.replace("_", " "), str(v)))
     width = max(len(r[0]) for r in rows)
     for k, v in rows:

@@ -11,7 +11,7 @@ def register(sub) -> None:
                                    "tracks.npz, intrinsics.json) into a COLMAP model (DIR/sparse/*.bin), a refined "
                                    "trajectory of every frame (DIR/trajectory.tum), the sparse cloud (sparse.ply), "
                                    "loops.txt and stats.json.")
-    p.add_argument("track_dir", help="the track stage's folder (e.g. RUN/20_track)")
+    p.add_argument("track_dir", help="the track stage's folder (e.g. RUN/20_track), or a run directory RUN")
     p.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
     p.add_argument("--frames", default=None,
                    help="enhanced frames (a FrameStore) for loop closure; default: TRACK_DIR/../10_enhance/frames "
@@ -42,9 +42,14 @@ def run(args) -> int:
     track_dir = Path(args.track_dir)
     if not track_dir.is_dir():
         raise InputError(track_dir, "no such track folder")
+    if not (track_dir / "tracks.npz").is_file() and (track_dir / "20_track" / "tracks.npz").is_file():
+        track_dir = track_dir / "20_track"  # a run directory: its track stage (as export takes RUN/40_fuse)
     out = Path(args.out)
     if out.resolve() == track_dir.resolve():
         raise InputError(out, "--out must not be the track folder (the input is never modified)")
+    from .common import check_output
+
+    check_output(out, "dir")
     frames = None
     fdir = Path(args.frames) if args.frames else track_dir.parent / "10_enhance" / "frames"
     if args.frames and not (fdir / "index.csv").is_file():

@@ -42,6 +42,28 @@ def add_overlap_arg(p) -> None:
     p.set_defaults(overlap=None)
 
 
+RUN_DIR_MARKERS = ("manifest.json", "recipe.yaml", "log.txt", "00_read")
+
+
+def check_run_dir(out) -> None:
+    """Refuse a run directory that cannot be one: a file, an unwritable place, or a folder holding other things.
+
+    A run used to be written into any existing folder (beside the user's files, which a later
+    ``--force`` or cleanup may then take with it), and a file or an unwritable place as ``--out``
+    failed only at the first write, as "unexpected FileExistsError" / "FileNotFoundError".
+    """
+    from pathlib import Path
+
+    from ..errors import InputError
+    from .common import check_output
+
+    out = Path(out)
+    check_output(out, "dir")
+    if out.is_dir() and any(out.iterdir()) and not any((out / m).exists() for m in RUN_DIR_MARKERS):
+        raise InputError(out, "exists and is not a run directory (no manifest.json); give a new or empty folder "
+                              "as --out, or the run directory of an earlier run to resume it")
+
+
 def add_log_file(path):
     """Append the library's log to ``path`` (the run's ``log.txt``); returns the handler to remove."""
     import logging
@@ -105,6 +127,7 @@ def run(args) -> int:
     import sys
     from pathlib import Path
 
+    from ..errors import InputError
     from ..pipeline import auto_recipe, run_pipeline
 
     recording = Path(args.recording)
@@ -114,9 +137,19 @@ def run(args) -> int:
         logging.getLogger("lowlight_mapper").info("recipe: %s", recipe or "built-in defaults")
     out = Path(args.out) if args.out else Path("runs") / recording.with_suffix("").name
     if not recording.exists():
-        from ..errors import InputError
-
         raise InputError(recording, "no such recording")
+    check_run_dir(out)
+    if not out.exists():
+        from ..config import load_recipe
+        from ..io.open import FORMATS, check_recipe_format, detect_format
+
+        # not a recording at all (an empty folder, a text file), or one the recipe does not read: say so
+        # before a run directory is made for it
+        rec = load_recipe(recipe, args.overrides)
+        if rec.reader.format == "auto":
+            detect_format(recording)
+        elif rec.reader.format in FORMATS:
+            check_recipe_format(recording, rec.reader.format, rec)
     if args.dry_run:
         plan = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
                             overrides=args.overrides, dry_run=True)
@@ -132,6 +165,11 @@ def run(args) -> int:
     try:
         summary = run_pipeline(recording, recipe, out, from_stage=args.from_stage, only=args.only, force=args.force,
                                overrides=args.overrides, report=not args.no_report, overlap=args.overlap)
+    except KeyboardInterrupt:
+        handler.stream.write("run interrupted (Ctrl-C): the stage that was running left nothing behind; "
+                             "rerun the same command to resume from it\n")
+        handler.flush()
+        raise
     except Exception as e:
         import traceback
 

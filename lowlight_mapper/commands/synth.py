@@ -54,6 +54,9 @@ def run(args) -> int:
 
     out = Path(args.out)
     fmt = args.fmt or ("bag" if out.suffix.lower() == ".bag" else "tum")
+    from .common import check_output
+
+    check_output(out, "file" if fmt == "bag" else "dir")
     site = SiteConfig()
     changes = {k: v for k, v in (("lamps", args.lamps), ("ambient", args.ambient), ("flicker", args.flicker),
                                              ("texture_size", args.texture_size))

@@ -47,6 +47,9 @@ def run(args) -> int:
     if not src.exists():
         raise InputError(src, "no such file or folder")
     out = Path(args.out)
+    from .common import check_output
+
+    check_output(out, "dir")
     if out.exists() and not args.force:
         raise InputError(out, "exists (use --force to replace it)")
     if out.resolve().is_relative_to(src.resolve()) and src.is_dir():
@@ -58,6 +61,9 @@ def run(args) -> int:
 
         enhancer = get_enhancer(dataclasses.replace(recipe.enhance, method=method))
     seq = open_sequence(src, recipe)
+    from ..io.write import remove_stale_partials
+
+    remove_stale_partials(out, "tmp")  # of a track killed outright
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)

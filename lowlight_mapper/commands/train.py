@@ -63,6 +63,9 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise ConfigError(f"train: {e}") from None
+    from .common import check_output
+
+    check_output(args.out, "file")
     meta = train(cfg, args.data, args.out, resume=args.resume)
     loss = meta.get("loss_last100", {})
     from pathlib import Path

@@ -17,12 +17,55 @@ def select_indices(n: int, reader=None) -> np.ndarray:
     """Source indices kept by ``reader.start/stop/stride`` (a :class:`~lowlight_mapper.config.ReaderConfig`)."""
     if reader is None:
         return np.arange(n)
-    start = int(reader.start or 0)
+    check_reader(reader)
+    start = 0 if reader.start is None else int(reader.start)
     stop = n if reader.stop is None else min(int(reader.stop), n)
-    stride = int(reader.stride or 1)
-    if start < 0 or stride < 1:
-        raise InputError(None, f"reader.start must be >= 0 and reader.stride >= 1 (got {start}, {stride})")
+    stride = 1 if reader.stride is None else int(reader.stride)
     return np.arange(start, max(start, stop), stride)
+
+
+def check_reader(reader) -> None:
+    """Raise :class:`~lowlight_mapper.errors.ConfigError` naming the key for a reader value no reader can use.
+
+    ``stride: 0`` or ``depth_scale: 0`` used to be read as "unset" and silently replaced by the default.
+    """
+    from ..errors import ConfigError
+
+    if reader is None:
+        return
+    checks = [("start", getattr(reader, "start", 0), lambda v: v >= 0, ">= 0"),
+              ("stop", getattr(reader, "stop", None), lambda v: v >= 0, ">= 0 (or null = to the end)"),
+              ("stride", getattr(reader, "stride", 1), lambda v: v >= 1, ">= 1"),
+              ("depth_scale", getattr(reader, "depth_scale", None), lambda v: v > 0, "> 0 metres per unit (or null)"),
+              ("rate_hz", getattr(reader, "rate_hz", None), lambda v: v > 0, "> 0 Hz (or null)"),
+              ("tum_max_dt", getattr(reader, "tum_max_dt", 0.02), lambda v: v > 0, "> 0 s")]
+    for key, value, ok, want in checks:
+        if value is not None and not (np.isfinite(value) and ok(value)):
+            raise ConfigError(f"reader.{key} must be {want}, got {value!r}")
+
+
+def check_camera(camera) -> None:
+    """Raise :class:`~lowlight_mapper.errors.ConfigError` for focal lengths that are not positive, or a
+    principal point / distortion that is not finite (``--set camera.fx=-5`` used to be accepted)."""
+    from ..errors import ConfigError
+
+    if camera is None:
+        return
+    for key in ("fx", "fy", "depth_fx", "depth_fy"):
+        v = getattr(camera, key, None)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise ConfigError(f"camera.{key} must be > 0 pixels (or null), got {v!r}")
+    for key in ("cx", "cy", "depth_cx", "depth_cy", "depth_to_color_x_m"):
+        v = getattr(camera, key, None)
+        if v is not None and not np.isfinite(v):
+            raise ConfigError(f"camera.{key} must be a finite number, got {v!r}")
+    dist = getattr(camera, "dist", None)
+    if dist is not None:
+        if len(dist) not in (0, 4, 5, 8, 12, 14):
+            raise ConfigError(f"camera.dist must hold 4, 5, 8, 12 or 14 OpenCV coefficients (k1 k2 p1 p2 [k3 ...]), "
+                              f"got {len(dist)}")
+        if not all(np.isfinite(d) for d in dist):
+            raise ConfigError(f"camera.dist must be finite numbers, got {list(dist)!r}")
 
 
 def camera_intrinsics(base: Intrinsics | None, camera, width: int, height: int, where: Path,
@@ -53,6 +96,31 @@ def camera_intrinsics(base: Intrinsics | None, camera, width: int, height: int, 
                       tuple(dist) if dist is not None else base.dist)
 
 
+JPEG_EXTS = (".jpg", ".jpeg")
+
+
+def check_jpeg_complete(path: Path) -> None:
+    """Raise :class:`InputError` when a JPEG file stops before its end-of-image marker (FF D9).
+
+    OpenCV decodes a truncated JPEG (a copy cut short, a full SD card) without an error: libjpeg
+    prints "Premature end of JPEG file" and fills the missing rows with grey, which a tracker then
+    takes for a real frame. Padding after the marker (zero bytes, whitespace) is allowed.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 4096))
+            tail = f.read()
+    except OSError as e:
+        raise InputError(path, f"cannot read the image ({e.strerror or e})") from None
+    if size == 0:
+        raise InputError(path, "empty image file (0 bytes)")
+    if not tail.rstrip(b"\x00 \t\r\n").endswith(b"\xff\xd9"):
+        raise InputError(path, "truncated or corrupt JPEG (no end-of-image marker): the file was cut short")
+
+
 def read_image(path: Path, mode: str) -> np.ndarray:
     """Read an image as ``"color"`` (RGB uint8), ``"grey"`` (uint8) or ``"depth"`` (uint16, unchanged)."""
     import cv2
@@ -60,6 +128,8 @@ def read_image(path: Path, mode: str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image file not found")
+    if path.suffix.lower() in JPEG_EXTS:
+        check_jpeg_complete(path)
     if mode == "depth":
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is None:

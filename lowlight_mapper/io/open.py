@@ -52,12 +52,19 @@ def open_sequence(path: str | Path, recipe=None):
     ``recipe.reader`` picks the format (``auto`` detects it) and the frames (start/stop/stride);
     ``recipe.camera`` gives intrinsics to formats that carry none and overrides others.
     """
+    from .common import check_camera, check_reader
+
     p = Path(path)
     fmt = getattr(getattr(recipe, "reader", None), "format", "auto") or "auto"
+    if recipe is not None:
+        check_reader(getattr(recipe, "reader", None))
+        check_camera(getattr(recipe, "camera", None))
     if not p.exists():
         raise InputError(p, "no such file or folder")
     if fmt == "auto":
         fmt = detect_format(p)
+    elif fmt in FORMATS:
+        check_recipe_format(p, fmt, recipe)
     if fmt not in FORMATS:
         raise InputError(p, f"reader.format {fmt!r} unknown (one of auto, {', '.join(FORMATS)})")
     if fmt == "euroc":
@@ -79,3 +86,29 @@ def open_sequence(path: str | Path, recipe=None):
     seq = cls(p, recipe)
     log.debug("opened %s: %s, %d frames", p, fmt, len(seq))
     return seq
+
+
+#: the shipped recipe of each format (``pipeline.FORMAT_RECIPES`` picks the same for ``--recipe auto``)
+_RECIPE_OF = {"bag": "realsense_d435", "tum": "tum_rgbd", "7scenes": "sevenscenes", "euroc": "euroc_mono"}
+
+
+def check_recipe_format(p: Path, fmt: str, recipe) -> None:
+    """A recipe that names a format (``reader.format: 7scenes``) on a recording of another format.
+
+    Reading a ``.bag`` with the 7-Scenes reader used to fail with "7scenes recordings are folders, this
+    is a file", and a TUM folder with "no frame-NNNNNN.color.{png,jpg} files": true, but silent on the
+    cause. Now the message names both formats and the way out. Only a recording whose own format is
+    recognised is refused; a folder the detector does not know is left to the forced reader.
+    """
+    try:
+        actual = detect_format(p)
+    except InputError:
+        return
+    if actual == fmt or (fmt == "images" and actual == "7scenes"):
+        return  # a 7-Scenes colour folder read as plain images is a valid choice
+    name = getattr(recipe, "name", None) or "the recipe"
+    mine = _RECIPE_OF.get(actual)
+    hint = f"use --recipe {mine}" if mine else "use a recipe for it"
+    raise InputError(p, f"this is a {actual} recording but recipe {name!r} reads {fmt} (reader.format: {fmt}); "
+                        f"{hint}, or --set reader.format=auto to apply this recipe anyway (its camera and reader "
+                        "settings, e.g. depth_scale, then apply to this recording too)")

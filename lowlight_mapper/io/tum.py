@@ -83,6 +83,8 @@ class TumSequence(Sequence):
             log.info("%s: intrinsics from camera.yaml in the folder", root)
             frag = load_recipe(root / "camera.yaml")
             camera, file_depth_scale = frag.camera, frag.reader.depth_scale
+        elif (root / "camera.yaml").is_file():
+            _warn_camera_yaml_overridden(root, camera, reader)
         intr = camera_intrinsics(None, camera, w, h, root, "TUM RGB-D")
         self._undistorter = None
         if intr.has_distortion and (reader.undistort if reader is not None else True):
@@ -121,6 +123,39 @@ class TumSequence(Sequence):
             color = self._undistorter.image(color)
         return Frame(index, t, k, color_u8=color, depth_m=depth_m, world_from_cam_gt=self._gt_per_frame[index],
                      meta={"source_index": int(self._source_index[index])})
+
+
+def _warn_camera_yaml_overridden(root: Path, camera, reader) -> None:
+    """The recipe's camera section wins over the folder's ``camera.yaml``: say so when they differ.
+
+    ``lowlight-mapper run`` picks the ``tum_rgbd`` recipe (Freiburg 1 intrinsics and distortion) for
+    every TUM folder, so a folder written by ``convert --format tum`` from another camera used to be
+    read with the wrong focal length and undistorted with the wrong coefficients, silently.
+    """
+    from ..config import load_recipe
+    from ..errors import ConfigError
+
+    try:
+        frag = load_recipe(root / "camera.yaml")
+    except ConfigError as e:
+        log.warning("%s: camera.yaml ignored (%s)", root, e)
+        return
+    fc = frag.camera
+    diffs = []
+    for key in ("fx", "fy", "cx", "cy"):
+        a, b = getattr(fc, key), getattr(camera, key, None)
+        if a is not None and b is not None and abs(float(a) - float(b)) > 1e-6:
+            diffs.append(f"{key} {b:g} (camera.yaml: {a:g})")
+    a_d, b_d = tuple(fc.dist or ()), tuple(getattr(camera, "dist", None) or ())
+    if getattr(camera, "dist", None) is not None and a_d != b_d:
+        diffs.append(f"dist {list(b_d)} (camera.yaml: {list(a_d) or 'none'})")
+    file_scale = frag.reader.depth_scale or TUM_DEPTH_SCALE
+    if reader is not None and reader.depth_scale and abs(reader.depth_scale - file_scale) > 1e-12:
+        diffs.append(f"depth_scale {reader.depth_scale:g} (camera.yaml: {file_scale:g})")
+    if diffs:
+        log.warning("%s: the recipe's camera/reader settings override the folder's camera.yaml: %s; "
+                    "to read the folder with its own calibration use --recipe %s", root, ", ".join(diffs),
+                    root / "camera.yaml")
 
 
 def write_tum_folder(frames, out_dir: Path, intrinsics, depth_scale: float = TUM_DEPTH_SCALE,

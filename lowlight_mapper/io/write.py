@@ -82,6 +82,9 @@ def write_sequence(frames: Iterable[Frame], out_path: str | Path, fmt: str, intr
     out = Path(out_path)
     if fmt not in WRITE_FORMATS:
         raise InputError(out, f"cannot write format {fmt!r} (one of {', '.join(WRITE_FORMATS)})")
+    for name, v in (("rate_hz", rate_hz), ("depth_scale", depth_scale)):
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(out, f"{name} must be > 0, got {v!r}")
     if out.exists() and not overwrite:
         raise InputError(out, "output exists (use overwrite / --overwrite to replace it)")
     if gt_mesh is not None and not Path(gt_mesh).is_file():
@@ -95,6 +98,7 @@ def write_sequence(frames: Iterable[Frame], out_path: str | Path, fmt: str, intr
         raise InputError(out, "no frames to write") from None
     stream = _GtCollector(itertools.chain([first], it), groundtruth)
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(out)
     tmp = _tmp_name(out)
     _remove(tmp)
     try:
@@ -136,6 +140,29 @@ def write_sequence(frames: Iterable[Frame], out_path: str | Path, fmt: str, intr
         raise
     log.info("wrote %s (%s, %d frames%s)", out, fmt, n, ", with ground truth" if gt is not None else "")
     return out
+
+
+def remove_stale_partials(out: Path, marker: str = "partial") -> list[Path]:
+    """Remove ``.NAME.partial-PID`` beside ``out`` left by writes whose process is gone.
+
+    A write killed outright (SIGKILL, power loss, or SIGTERM while pycolmap's signal handler is
+    installed) cannot clean up after itself; its temporary recording (hundreds of MB for a bag)
+    used to stay beside the output for good, since a later write only removes its own PID's.
+    """
+    from ..run import pid_alive
+
+    gone = []
+    for p in Path(out).parent.glob(f".{Path(out).name}.{marker}-*"):
+        try:
+            pid = int(p.name.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if pid == os.getpid() or pid_alive(pid):
+            continue
+        log.info("removing %s, left half-written by an interrupted write (process %d)", p, pid)
+        _remove(p)
+        gone.append(p)
+    return gone
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
