@@ -90,6 +90,8 @@ class Recipe:
 
 
 def _type_name(tp: Any) -> str:
+    if get_origin(tp) in (typing.Union, types.UnionType):  # Optional[int] -> "int or null"
+        return " or ".join("null" if a is type(None) else _type_name(a) for a in get_args(tp))
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
@@ -257,10 +259,18 @@ def load_recipe(name_or_path: str | Path | None = None, overrides: list[str] | N
         if "name" not in data:
             data["name"] = path.stem
     try:
-        data = apply_overrides(data, overrides)
-        return from_dict(Recipe, data, "")
+        return from_dict(Recipe, apply_overrides(data, overrides), "")
     except ConfigError as e:
         msg = str(e).lstrip(".: ")
+        if overrides and not msg.startswith("--set"):
+            try:  # the recipe alone is fine: the --set values are to blame, not the file
+                from_dict(Recipe, apply_overrides(data, None), "")
+            except ConfigError:
+                pass
+            else:
+                section = msg.split(":", 1)[0].split(".", 1)[0]
+                named = [o for o in overrides if o.split("=", 1)[0].strip().split(".", 1)[0] == section] or overrides
+                raise ConfigError(f"--set {' '.join(named)}: {msg}") from None
         raise ConfigError(f"{where}: {msg}" if not msg.startswith(where) else msg) from None
 
 

@@ -354,6 +354,8 @@ def publish(src: Path | None, dst: Path) -> bool:
         else:
             os.replace(tmp, dst)
     else:
+        if dst.is_file() and os.path.samefile(src, dst):
+            return True  # already a link to it (renaming a link over the same file is a no-op: tmp would stay)
         _link_or_copy(src, tmp)
         if dst.is_dir():
             shutil.rmtree(dst)
@@ -936,6 +938,7 @@ def build_summary(root: Path, results: dict[str, StageResult], not_applicable: d
             stages[name]["peak_rss_mib"] = float(stage_json["peak_rss_mib"])  # the process's high-water mark then
     for name, why in not_applicable.items():
         stages[name] = {"status": "not applicable", "reason": why}
+    stages = dict(sorted(stages.items()))  # in stage order (a stage may run after one that did not apply)
     info = _read_json(root / "00_read" / "info.json")
     metrics = _read_json(root / "60_evaluate" / "metrics.json") if "60_evaluate" in results else {}
     files = {}

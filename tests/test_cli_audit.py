@@ -81,6 +81,9 @@ def test_truncated_jpeg_is_refused_not_read_as_grey(tmp_path, capsys):
     one_line_error(capsys, ["convert", d, tmp_path / "o.bag", "--set", "camera.fx=50"], "img_2.jpg", "truncated")
     assert not any(p.name.startswith((".o.bag", "o.")) for p in tmp_path.iterdir())
     assert _digest(d) == before
+    # the photo path of `enhance` (a folder of photos) refuses it too
+    one_line_error(capsys, ["enhance", d, tmp_path / "enh", "--method", "gamma"], "img_2.jpg", "truncated")
+    assert _digest(d) == before
     # a complete JPEG with padding after the end-of-image marker still reads
     victim.write_bytes(data + b"\x00" * 16)
     rc, out, err = run_cli(capsys, "convert", d, tmp_path / "o.bag", "--set", "camera.fx=50")
@@ -417,3 +420,11 @@ def test_convert_rate_and_depth_scale_must_be_positive(tmp_path, capsys, flag):
     with pytest.raises(Exception, match="must be > 0"):
         write_sequence(_frames(), tmp_path / "o.bag", "bag", K, **{"rate_hz" if flag[0] == "--rate" else
                                                                    "depth_scale": float(flag[1])})
+
+
+def test_train_refuses_zero_steps_and_a_non_pt_output(tmp_path, capsys):
+    """`train --steps 0` wrote untrained weights with exit 0; `--out w.txt` was accepted."""
+    data = _jpeg_folder(tmp_path)
+    one_line_error(capsys, ["train", "--data", data, "--out", tmp_path / "w.pt", "--steps", "0"], "--steps", ">= 1")
+    one_line_error(capsys, ["train", "--data", data, "--out", tmp_path / "w.txt", "--steps", "2"], "w.txt", ".pt")
+    assert not list(tmp_path.glob("w.*"))

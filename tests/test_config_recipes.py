@@ -120,3 +120,18 @@ def test_overrides():
         load_recipe(None, ["fuse.voxel_size"])
     with pytest.raises(ConfigError, match="unknown key"):
         load_recipe(None, ["fuse.nope=1"])
+
+
+def test_bad_set_values_are_blamed_on_the_set_not_the_recipe_file():
+    """A --set value that breaks a section names the --set, not the recipe file (which is fine); types read as
+    a user writes them ("int or null", not "Optional")."""
+    from lowlight_mapper.config import load_recipe
+    from lowlight_mapper.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        load_recipe("realsense_d435", ["track.max_corners=300", "fuse.voxel_size=-1"])
+    msg = str(e.value)
+    assert msg.startswith("--set fuse.voxel_size=-1:") and "voxel_size must be > 0" in msg
+    assert "realsense_d435.yaml" not in msg and "max_corners" not in msg
+    with pytest.raises(ConfigError, match=r"^--set reader.stop=abc: reader.stop: expected int or null, got 'abc'"):
+        load_recipe("realsense_d435", ["reader.stop=abc"])

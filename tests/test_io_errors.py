@@ -109,7 +109,7 @@ def test_bad_trajectories(tmp_path, capsys):
     gt.write_text("".join(f"{t} {t} 0 0 0 0 0 1\n" for t in range(5)))
     one_line_error(capsys, ["eval", str(est), str(gt)], "est.tum", "out of order")
     est.write_text("100 0 0 0 0 0 0 1\n101 1 0 0 0 0 0 1\n102 1 1 0 0 0 0 1\n")
-    one_line_error(capsys, ["eval", str(est), str(gt)], "have ground truth within")
+    one_line_error(capsys, ["eval", str(est), str(gt)], "est.tum", "have ground truth within", "gt.tum")
     est.write_text("0 0 0 zero 0 0 0 1\n")
     one_line_error(capsys, ["eval", str(est), str(gt)], "est.tum", "not a number")
 

@@ -379,3 +379,21 @@ def test_no_depth_no_mesh_and_stale_mesh_removed(tmp_path, recording, calls, mon
     assert s["files"]["sparse"]["from"] == "30_refine/sparse"
     m = json.loads((run / "manifest.json").read_text())
     assert m["stages"]["40_fuse"]["status"] == "not applicable"
+
+
+def test_publish_twice_leaves_no_temporary_file(tmp_path):
+    """Publishing a file already linked at the top level must not leave ``.NAME.tmp-PID`` behind (renaming a hard
+    link onto the same file does nothing; every rerun then logged a half-written leftover)."""
+    from lowlight_mapper.pipeline import publish
+
+    src = tmp_path / "stage" / "trajectory.tum"
+    src.parent.mkdir()
+    src.write_text("0 0 0 0 0 0 0 1\n")
+    dst = tmp_path / "trajectory.tum"
+    assert publish(src, dst) and publish(src, dst)
+    assert dst.read_text() == src.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stage", "trajectory.tum"]
+    src2 = tmp_path / "stage" / "other.tum"
+    src2.write_text("1 0 0 0 0 0 0 1\n")
+    assert publish(src2, dst) and dst.read_text() == src2.read_text()  # a new source still replaces it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stage", "trajectory.tum"]

@@ -86,7 +86,12 @@ def run(args) -> int:
         est_path = _find_run_trajectory(est_path)
     est = Trajectory.read_tum(est_path)
     gt, gt_kind = load_groundtruth(args.gt, recipe)
-    a = ate(est, gt, align=align, max_dt=max_dt, offset=args.offset)
+    try:
+        a = ate(est, gt, align=align, max_dt=max_dt, offset=args.offset)
+    except InputError as e:  # name the estimate and the truth it was compared with
+        if e.path is not None:
+            raise
+        raise InputError(est_path, f"{e.problem} (ground truth {args.gt})") from None
     try:
         r = rpe(est, gt, delta=delta, unit=args.rpe_unit, align=align, max_dt=max_dt, all_pairs=args.all_pairs,
                 offset=args.offset)

@@ -35,10 +35,13 @@ def run(args) -> int:
     if (src / "40_fuse").is_dir():
         fuse_dir, refine_dir = src / "40_fuse", Path(args.refine) if args.refine else src / "30_refine"
         out = Path(args.out) if args.out else src / "50_export"
+    elif (src / "30_refine").is_dir():  # a run without a mesh (no depth, or fusion off): model and trajectory
+        fuse_dir, refine_dir = None, Path(args.refine) if args.refine else src / "30_refine"
+        out = Path(args.out) if args.out else src / "50_export"
     else:
         fuse_dir, refine_dir = src, Path(args.refine) if args.refine else None
         if not args.out:
-            raise InputError(src, "not a run directory (no 40_fuse/); give --out")
+            raise InputError(src, "not a run directory (no 40_fuse/ or 30_refine/); give --out")
         out = Path(args.out)
     from .common import check_output
 

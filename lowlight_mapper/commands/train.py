@@ -63,8 +63,15 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise ConfigError(f"train: {e}") from None
+    from pathlib import Path as _P
+
     from .common import check_output
 
+    if args.steps < 1 and not args.resume:
+        raise ConfigError("train: --steps must be >= 1 (0 steps would write untrained weights)")
+    if _P(args.out).suffix.lower() != ".pt":
+        raise ConfigError(f"train: --out {args.out}: the weights file must end in .pt (its ONNX copy is written "
+                          "beside it as .onnx)")
     check_output(args.out, "file")
     meta = train(cfg, args.data, args.out, resume=args.resume)
     loss = meta.get("loss_last100", {})

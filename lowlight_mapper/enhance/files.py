@@ -25,6 +25,10 @@ PHOTO_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 def _read_photo(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     import cv2
 
+    from ..io.common import JPEG_EXTS, check_jpeg_complete
+
+    if Path(path).suffix.lower() in JPEG_EXTS:
+        check_jpeg_complete(path)  # OpenCV fills a cut-short JPEG's missing rows with grey and says nothing
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(path, "not a readable image")

@@ -146,6 +146,8 @@ def ate(est: Trajectory, gt: Trajectory, align: str = "sim3", max_dt: float = 0.
         raise ValueError(f"align must be one of {ALIGNS}, got {align!r}")
     ie, ig = associate(est, gt, max_dt, offset)
     need = 1 if align == "none" else 3
+    if len(est) < need:
+        raise InputError(None, f"the estimate has only {len(est)} pose(s) (need {need} to align)")
     if len(ie) < need:
         raise InputError(None, f"only {len(ie)} of {len(est)} estimated poses have ground truth within "
                                f"{max_dt} s (need {need}); are the timestamps in the same clock?")

@@ -191,8 +191,8 @@ def fuse_stage(cfg: FuseConfig, seq, trajectory: Trajectory, frames=None, out_di
                          "(set fuse.enabled: false for monocular recordings)")
     indices, poses = match_poses(seq.timestamps, trajectory, cfg.max_dt)
     if len(indices) == 0:
-        raise StageError(f"none of the {len(trajectory)} trajectory poses matches a frame timestamp within "
-                         f"{cfg.max_dt} s (fuse.max_dt)")
+        raise StageError(f"{seq.path}: none of the {len(trajectory)} trajectory poses matches a frame timestamp "
+                         f"within {cfg.max_dt} s (fuse.max_dt); are the trajectory's timestamps the recording's?")
     n_with_pose = len(indices)
     sel = select_frames(cfg, indices, poses)
     indices, poses = indices[sel], poses[sel]
