@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from .errors import ConfigError, InputError, StageError
+from .io.open import FORMAT_RECIPES
 from .run import RunDir, StageResult, atomic_write_json, atomic_write_text, digest_path
 
 log = logging.getLogger(__name__)
@@ -277,7 +278,6 @@ def resolve_stage(name: str, stages: Iterable[Stage] | None = None) -> str:
     raise ConfigError(f"unknown stage {name!r} (stages: {', '.join(n.split('_', 1)[-1] for n in names)})")
 
 
-FORMAT_RECIPES = {"bag": "realsense_d435", "tum": "tum_rgbd", "7scenes": "sevenscenes", "euroc": "euroc_mono"}
 
 
 def auto_recipe(recording: str | Path) -> str | None:

@@ -88,8 +88,8 @@ def open_sequence(path: str | Path, recipe=None):
     return seq
 
 
-#: the shipped recipe of each format (``pipeline.FORMAT_RECIPES`` picks the same for ``--recipe auto``)
-_RECIPE_OF = {"bag": "realsense_d435", "tum": "tum_rgbd", "7scenes": "sevenscenes", "euroc": "euroc_mono"}
+#: the shipped recipe of each format (what ``--recipe auto`` picks: ``pipeline.auto_recipe``)
+FORMAT_RECIPES = {"bag": "realsense_d435", "tum": "tum_rgbd", "7scenes": "sevenscenes", "euroc": "euroc_mono"}
 
 
 def check_recipe_format(p: Path, fmt: str, recipe) -> None:
@@ -107,7 +107,7 @@ def check_recipe_format(p: Path, fmt: str, recipe) -> None:
     if actual == fmt or (fmt == "images" and actual == "7scenes"):
         return  # a 7-Scenes colour folder read as plain images is a valid choice
     name = getattr(recipe, "name", None) or "the recipe"
-    mine = _RECIPE_OF.get(actual)
+    mine = FORMAT_RECIPES.get(actual)
     hint = f"use --recipe {mine}" if mine else "use a recipe for it"
     raise InputError(p, f"this is a {actual} recording but recipe {name!r} reads {fmt} (reader.format: {fmt}); "
                         f"{hint}, or --set reader.format=auto to apply this recipe anyway (its camera and reader "
