@@ -49,7 +49,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from .errors import ConfigError, InputError, StageError
-from .io.open import FORMAT_RECIPES
 from .run import RunDir, StageResult, atomic_write_json, atomic_write_text, digest_path
 
 log = logging.getLogger(__name__)
@@ -282,7 +281,7 @@ def resolve_stage(name: str, stages: Iterable[Stage] | None = None) -> str:
 
 def auto_recipe(recording: str | Path) -> str | None:
     """Name of the shipped recipe for the recording's format (None: the built-in defaults)."""
-    from .io.open import detect_format
+    from .io.open import FORMAT_RECIPES, detect_format
 
     try:
         fmt = detect_format(recording)
