@@ -422,8 +422,10 @@ def detect_loops(
     cv2.setRNGSeed(seed)
     verified = 0
     skip_until = -1
+    from ..progress import progress
+
     try:
-        for b, cand, same, keep, score in plan:
+        for b, cand, same, keep, score in progress(plan, total=len(plan), desc="refine: loops", unit="keyframe"):
             if b <= skip_until:
                 continue
             fb = feat(b)
