@@ -79,3 +79,24 @@ def test_euroc_mono_tracks_the_excerpt(shared_data):
     assert all(r.world_from_cam is None for r in res) and res[0].status == "lost"
     assert all(r.corners > 100 for r in res)  # 200 corners kept alive on real grey images
     assert np.median([r.tracked for r in res[1:]]) > 180
+
+
+def test_redkitchen_monocular_150_frames(shared_data):
+    """The monocular back end (local bundle adjustment) on 150 real kitchen frames, colour only: every frame posed
+    in one segment, Sim(3) ATE measured 1.9 cm over the 1.07 m walk (seeds 0-2: 1.7-2.9 cm; 1.5-3.5 without the
+    local BA: at this length the two tie, the BA's gain shows on the 500-frame walk and the turning site)."""
+    from lowlight_mapper.config import load_recipe
+    from lowlight_mapper.evaluate.ate import ate
+    from lowlight_mapper.geometry import Trajectory
+    from lowlight_mapper.io.open import open_sequence
+    from lowlight_mapper.track.stage import make_tracker, run_tracker, sequence_frames
+
+    src = need_data(shared_data, "redkitchen_0000_0499")
+    rec = load_recipe("sevenscenes", ["reader.stop=150"])
+    seq = open_sequence(src, rec)
+    tr = make_tracker(rec.track, seq.intrinsics, "mono")
+    res = run_tracker(tr, sequence_frames(seq, None, use_depth=False))
+    rows = [r for r in res if r.world_from_cam is not None]
+    assert len(rows) == 150 and len({r.segment for r in rows}) == 1
+    traj = Trajectory(np.array([r.timestamp for r in rows]), np.stack([r.world_from_cam for r in rows]))
+    assert ate(traj, seq.groundtruth, align="sim3").rmse < 0.04
