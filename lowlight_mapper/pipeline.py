@@ -287,6 +287,11 @@ def auto_recipe(recording: str | Path) -> str | None:
         fmt = detect_format(recording)
     except InputError:
         return None
+    if fmt == "tum" and (Path(recording) / "camera.yaml").is_file():
+        # a TUM folder with its own calibration (what `convert --format tum` writes, from any camera): the
+        # tum_rgbd recipe's Freiburg 1 camera would override it (the kitchen's folder: fx 517.3 for 525)
+        log.info("%s: the folder carries camera.yaml: built-in defaults, not the Freiburg 1 recipe", recording)
+        return None
     return FORMAT_RECIPES.get(fmt)
 
 

@@ -118,6 +118,13 @@ def test_tum_camera_yaml_overridden_by_recipe_is_said(tmp_path, capsys):
     assert "dist [0.2624" in err
     rc, out, err = run_cli(capsys, "info", tum)  # no recipe: the folder's own camera, no warning
     assert rc == 0 and "fx 30.000" in out and "override" not in err
+    # `run` picks the recipe from the format: a TUM folder with its own camera.yaml gets the built-in defaults
+    # (the folder's calibration), a plain TUM benchmark folder the Freiburg 1 recipe
+    from lowlight_mapper.pipeline import auto_recipe
+
+    assert auto_recipe(tum) is None
+    (tum / "camera.yaml").unlink()
+    assert auto_recipe(tum) == "tum_rgbd"
 
 
 # ---- reader and camera values that used to be taken as "unset" ---------------------------------------
