@@ -188,6 +188,22 @@ class RunDir:
             fcntl.flock(fh, fcntl.LOCK_UN)
             fh.close()
 
+    @staticmethod
+    def locked_by_another(root: str | Path) -> bool:
+        """Whether another live process holds ``root/.lock`` now (a probe: nothing is created or kept)."""
+        import fcntl
+
+        path = Path(root) / ".lock"
+        if not path.is_file():
+            return False
+        with open(path, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(fh, fcntl.LOCK_UN)
+        return False
+
     # ---- stages ------------------------------------------------------------------------------
     @staticmethod
     def stage_key(name: str, version: int | str, config: Any, inputs: dict[str, str]) -> str:

@@ -435,3 +435,24 @@ def test_train_refuses_zero_steps_and_a_non_pt_output(tmp_path, capsys):
     one_line_error(capsys, ["train", "--data", data, "--out", tmp_path / "w.pt", "--steps", "0"], "--steps", ">= 1")
     one_line_error(capsys, ["train", "--data", data, "--out", tmp_path / "w.txt", "--steps", "2"], "w.txt", ".pt")
     assert not list(tmp_path.glob("w.*"))
+
+
+def test_run_refused_by_the_lock_writes_nothing_into_the_other_runs_log(tmp_path, capsys):
+    """A second `run` on a run directory another process is using is refused in one line, before its log lines
+    go into that run's log.txt."""
+    import fcntl
+
+    from lowlight_mapper.run import RunDir
+
+    bag = write_sequence(_frames(), tmp_path / "rec.bag", "bag", K)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "manifest.json").write_text("{}")
+    (out / "log.txt").write_text("the other run's log\n")
+    assert not RunDir.locked_by_another(out)
+    with open(out / ".lock", "a+") as fh:  # another process's lock (flock locks are per open file)
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert RunDir.locked_by_another(out)
+        one_line_error(capsys, ["run", bag, "--out", out], "another run is using this run directory")
+    assert (out / "log.txt").read_text() == "the other run's log\n"
+    assert not RunDir.locked_by_another(out)

@@ -157,6 +157,12 @@ def run(args) -> int:
         for row in plan["plan"]:
             print(f"  {row['stage']:<12} {row['status']:<15} {row['why']}")
         return 0
+    from ..errors import StageError
+    from ..run import RunDir
+
+    if RunDir.locked_by_another(out):
+        # refused before its log lines go into the other run's log.txt
+        raise StageError(f"{out}: another run is using this run directory")
     handler = add_log_file(out / "log.txt")
     cmd = sys.argv[1:] if Path(sys.argv[0]).name == "lowlight-mapper" else [
         "run", str(recording), "--out", str(out), *(["--recipe", str(args.recipe)] if args.recipe else []),
