@@ -21,6 +21,10 @@ class InputError(LowlightMapperError):
         super().__init__(f"{path}: {problem}" if path is not None else problem)
 
 
+class MissingIntrinsicsError(InputError):
+    """A recording that carries no intrinsics (image folders, videos, TUM folders) opened without a camera."""
+
+
 class ConfigError(LowlightMapperError):
     """A recipe or ``--set`` override that is not valid (unknown key, wrong type, bad value)."""
 

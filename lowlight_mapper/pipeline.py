@@ -277,8 +277,6 @@ def resolve_stage(name: str, stages: Iterable[Stage] | None = None) -> str:
     raise ConfigError(f"unknown stage {name!r} (stages: {', '.join(n.split('_', 1)[-1] for n in names)})")
 
 
-
-
 def auto_recipe(recording: str | Path) -> str | None:
     """Name of the shipped recipe for the recording's format (None: the built-in defaults)."""
     from .io.open import FORMAT_RECIPES, detect_format

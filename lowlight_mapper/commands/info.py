@@ -28,7 +28,7 @@ def run(args) -> int:
     import dataclasses
     import json
 
-    from ..errors import InputError
+    from ..errors import MissingIntrinsicsError
     from ..io import open_sequence
     from .common import load_recipe_from_args
 
@@ -36,11 +36,9 @@ def run(args) -> int:
     no_intrinsics = False
     try:
         seq = open_sequence(args.recording, recipe)
-    except InputError as e:
+    except MissingIntrinsicsError:
         # image folders, videos and TUM folders carry no intrinsics; info used to stop there, so a user
         # could not even see the frame count and resolution needed to pick them
-        if "carry no intrinsics" not in e.problem:
-            raise
         no_intrinsics = True
         seq = open_sequence(args.recording, dataclasses.replace(
             recipe, camera=dataclasses.replace(recipe.camera, fx=1.0, fy=None, cx=None, cy=None, dist=None)))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, MissingIntrinsicsError
 from ..geometry import Intrinsics, Trajectory, associate_timestamps, interpolate_poses
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,7 @@ def camera_intrinsics(base: Intrinsics | None, camera, width: int, height: int, 
     dist = getattr(camera, "dist", None) if camera is not None else None
     if base is None:
         if fx is None:
-            raise InputError(where, f"{fmt} recordings carry no intrinsics: give them in the recipe "
+            raise MissingIntrinsicsError(where, f"{fmt} recordings carry no intrinsics: give them in the recipe "
                                     f"(camera: {{fx: ..., fy: ..., cx: ..., cy: ...}}) or with --set camera.fx=...")
         return Intrinsics(int(width), int(height), float(fx), float(fy if fy is not None else fx),
                           float(cx if cx is not None else (width - 1) / 2.0),

@@ -686,14 +686,10 @@ def _pass_through(track_dir: Path, out_dir: Path, n_kf: int, t0: float) -> dict:
     if traj is not None and len(traj) == 0:
         traj = None
         reason += " (no frame has a pose: tracking never started)"
-    try:
-        lines = [ln for ln in src.read_text().splitlines() if ln.strip() and not ln.startswith("#")] if traj is None else []
-    except OSError:
-        lines = []
     if traj is not None:
         traj.write_tum(out_dir / "trajectory.tum", header="not refined: " + reason)
-    else:
-        _write_text(out_dir / "trajectory.tum", "# not refined: " + reason + "\n" + "\n".join(lines))
+    else:  # no pose to keep (read_tum reads every pose line there is, or raises)
+        _write_text(out_dir / "trajectory.tum", "# not refined: " + reason + "\n")
     rec = pycolmap.Reconstruction()
     ij = track_dir / "intrinsics.json"
     if ij.is_file():
