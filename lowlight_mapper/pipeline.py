@@ -16,14 +16,15 @@ section(s) and the keys of the stages it reads (the read stage: the digest of th
 of its ground-truth files). An unchanged stage is skipped; a changed parameter reruns that stage
 and every stage after it that reads it; a killed run resumes at the stage it was in.
 
-With ``overlap=True`` (``--overlap``, ``LOWLIGHT_MAPPER_OVERLAP=1``; off by default) 10_enhance
+By default (``overlap=None``: on unless ``LOWLIGHT_MAPPER_OVERLAP=0``; ``--no-overlap``) 10_enhance
 and 20_track run concurrently when both must run (a thread each): track reads every enhanced frame
 as soon as enhance has written it (:class:`~lowlight_mapper.io.framestore.LiveFrameStore`). Each
 keeps its folder, key, manifest entry and atomic rename (track's folder only after enhance's); the
-files are the same as one after the other. It is off by default: it saved only about 1 s of the
-demo's 18 s on 2 cores, and in one of ~90 overlapped runs the enhanced grey of four frames differed
-by one level in a few hundred pixels (not reproduced, cause unknown; docs/notes/pipeline.md). ``report.json: realtime`` is then the wall time
-from the start of enhance to the end of fuse, not the sum of the stage times.
+files are the same as one after the other (the demo's enhanced frames, trajectory and tracks
+compared over 26 overlapped and 6 sequential runs, session 10; docs/notes/pipeline.md). It was off
+from session 3 to 9: it saved little then, and in one of ~90 overlapped runs with the torch runtime
+of that time four enhanced frames differed by one grey level. ``report.json: realtime`` is then the
+wall time from the start of enhance to the end of fuse, not the sum of the stage times.
 
 After the stages, the run directory's top level gets what users look for, each replaced
 atomically: ``trajectory.tum``, ``mesh.ply``, ``mesh.glb``, ``sparse/``, ``report.json`` and
@@ -454,8 +455,8 @@ def run_pipeline(
             saying which stages would run and why (changed keys of the recipe, code version, inputs).
         overlap: run a stage and the stage that reads its output concurrently when both must run in this
             invocation (enhance and track: track reads each enhanced frame as soon as it is written; same
-            files, keys and results as one after the other). Default off (``LOWLIGHT_MAPPER_OVERLAP=1``
-            turns it on).
+            files, keys and results as one after the other). None (default): on unless
+            ``LOWLIGHT_MAPPER_OVERLAP=0``.
     """
     from .config import dump_recipe
 
@@ -481,7 +482,7 @@ def run_pipeline(
         forced |= set(names[names.index(from_name):])
 
     if overlap is None:
-        overlap = os.environ.get("LOWLIGHT_MAPPER_OVERLAP", "0") not in ("0", "")
+        overlap = os.environ.get("LOWLIGHT_MAPPER_OVERLAP", "1") not in ("0", "")
     run = RunDir(root)
     t_start = time.perf_counter()
     plan: list[dict] = []

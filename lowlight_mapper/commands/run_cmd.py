@@ -35,10 +35,9 @@ def add_overlap_arg(p) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--overlap", dest="overlap", action="store_true",
                    help="run enhance and track concurrently when both run, track reading each enhanced frame as it "
-                        "is written (no faster on 2 busy cores in the measurements so far; off by default, see "
-                        "docs/notes/pipeline.md; also LOWLIGHT_MAPPER_OVERLAP=1)")
+                        "is written (the default; the same files as one after the other)")
     g.add_argument("--no-overlap", dest="overlap", action="store_false",
-                   help="run enhance and track one after the other (the default)")
+                   help="run enhance and track one after the other (also LOWLIGHT_MAPPER_OVERLAP=0)")
     p.set_defaults(overlap=None)
 
 
