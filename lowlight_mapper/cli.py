@@ -60,22 +60,13 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def _join_warm_imports(timeout_s: float = 60.0) -> None:
-    """Let the pipeline's background import thread finish before the process exits.
+def _join_warm_imports() -> None:
+    """Let the pipeline's background import thread finish before the process exits (see
+    :func:`lowlight_mapper.pipeline.join_warm_imports`: when a run failed early, the interpreter used to exit in the
+    middle of Open3D's import and the C++ runtime aborted, exit code 134 instead of 1)."""
+    from .pipeline import join_warm_imports
 
-    It is a daemon thread loading Open3D / numba kernels; when a run fails early (a corrupt frame,
-    ``--only fuse`` on a new run directory) the interpreter used to exit in the middle of those
-    imports and the C++ runtime aborted the process after the one-line error ("terminate called
-    without an active exception", exit code 134 instead of 1; seen about one run in three).
-    """
-    import threading
-
-    try:
-        for t in threading.enumerate():
-            if t.name == "warm-imports" and t.is_alive() and t is not threading.current_thread():
-                t.join(timeout_s)
-    except KeyboardInterrupt:  # a second Ctrl-C: leave now
-        pass
+    join_warm_imports()
 
 
 def _setup_logging(verbose: int, quiet: bool) -> None:

@@ -456,3 +456,30 @@ def test_run_refused_by_the_lock_writes_nothing_into_the_other_runs_log(tmp_path
         one_line_error(capsys, ["run", bag, "--out", out], "another run is using this run directory")
     assert (out / "log.txt").read_text() == "the other run's log\n"
     assert not RunDir.locked_by_another(out)
+
+
+def test_library_run_that_fails_early_waits_for_the_background_imports(tmp_path, monkeypatch):
+    """The same for a script calling ``run_pipeline``: its error propagates only after the import thread ended
+    (else the script's exit right after could cut Open3D's import off and abort the process)."""
+    import threading
+    import time
+
+    from lowlight_mapper import pipeline
+    from lowlight_mapper.errors import InputError
+
+    done = threading.Event()
+
+    def fake_warm_imports(**kwargs):
+        def work():
+            time.sleep(0.3)
+            done.set()
+
+        threading.Thread(target=work, name="warm-imports", daemon=True).start()
+
+    monkeypatch.setattr(pipeline, "warm_imports", fake_warm_imports)
+    monkeypatch.delenv("LOWLIGHT_MAPPER_WARM_IMPORTS", raising=False)
+    rec = tmp_path / "empty_recording"
+    rec.mkdir()
+    with pytest.raises(InputError):
+        pipeline.run_pipeline(rec, None, tmp_path / "run")
+    assert done.is_set()
