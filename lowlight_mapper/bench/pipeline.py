@@ -306,7 +306,7 @@ def _ours(spec: dict) -> dict:
     traj_file = out / "30_refine" / "trajectory.tum"
     if not traj_file.is_file():
         traj_file = out / "20_track" / "trajectory.tum"
-    est = Trajectory.read_tum(traj_file)
+    est = Trajectory.read_tum(traj_file, allow_empty=True)  # a run whose tracking never started: 0 % posed
     seq = open_sequence(spec["recording"], load_recipe(spec["recipe"], spec["seq_overrides"]))
     try:
         res.update(trajectory_metrics(est, seq.groundtruth, n))

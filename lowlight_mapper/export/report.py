@@ -166,7 +166,9 @@ def trajectory_section(root: Path, summary: dict) -> str:
     src = root / rel if rel and (root / rel).is_file() else best_trajectory_path(root)
     if src is None:
         return _note("no trajectory in this run")
-    est = Trajectory.read_tum(src)
+    est = Trajectory.read_tum(src, allow_empty=True)
+    if len(est) == 0:
+        return _note(f"{src.relative_to(root)} has no poses (tracking never started)")
     gt = None
     gt_file = root / "60_evaluate" / "groundtruth.tum"
     if gt_file.is_file():
@@ -174,7 +176,8 @@ def trajectory_section(root: Path, summary: dict) -> str:
     else:
         gt = _groundtruth_of(summary)
     vo_file = root / "20_track" / "trajectory.tum"
-    vo = Trajectory.read_tum(vo_file) if vo_file.is_file() and vo_file != src else None
+    vo = Trajectory.read_tum(vo_file, allow_empty=True) if vo_file.is_file() and vo_file != src else None
+    vo = vo if vo is not None and len(vo) else None
     metrics = summary.get("metrics") or {}
     fig = _figure(6.5, 5.2)
     ax = fig.add_subplot(1, 1, 1)
