@@ -66,7 +66,7 @@ def test_suite_on_tiny_site(tiny_site, tmp_path):
         assert ours[col] is not None and ours[col] >= 0, col
     parts = sum(ours[c] for c in ("enhance ms/f", "track ms/f", "refine ms/f", "fuse ms/f"))
     # e2e: the wall time from the start of enhance to the end of fuse: at least track + refine + fuse (they run
-    # one after another; with --overlap enhance runs beside track), at most the sum of the four stages plus the
+    # one after another; enhance runs beside track by default), at most the sum of the four stages plus the
     # pipeline's bookkeeping between them (cache keys, renames: well under 0.5 s in all)
     assert sum(ours[c] for c in ("track ms/f", "refine ms/f", "fuse ms/f")) <= ours["e2e ms/f"] <= parts + 500.0 / 34
     assert ours["e2e / duration"] == pytest.approx(ours["e2e ms/f"] * 34 / 1000.0 / seq.duration_s, rel=1e-6)

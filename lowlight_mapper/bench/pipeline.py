@@ -565,8 +565,8 @@ def speed_table(records: list[dict]) -> Table:
               g["refine_ms"], g["fuse_ms"], g["e2e_s"], g["rt_ratio"], g.get("enhance_cpu_ms"), g.get("track_cpu_ms"),
               g.get("refine_cpu_ms"), g.get("fuse_cpu_ms"), g.get("e2e_cpu_s"), g.get("load_avg"))
     t.notes.append("ms/f: stage seconds (.stage.json) over all frames of the recording; CPU: the process's CPU time "
-                   "while the stage ran (every thread); with --overlap (off by default) enhance and track run concurrently, "
-                   "so their ms/f overlap and their CPU columns both count the shared span; "
+                   "while the stage ran (every thread); enhance and track run concurrently (the default; --no-overlap: "
+                   "one after the other), so their ms/f overlap and their CPU columns both count the shared span; "
                    "e2e s: wall time from the start of enhance to the end of fuse (report.json realtime.seconds), "
                    "e2e CPU s the process's CPU time over it; real-time factor = e2e s / recording s (< 1: faster "
                    "than real time); load avg: 1-minute load average when the run ended (2 cores: above 2 the wall "
