@@ -45,22 +45,9 @@ def run_names(recordings: Iterable[str | Path]) -> list[str]:
     return out
 
 
-def _mesh_vertices(path: Path) -> int | None:
-    """Vertex count from a PLY header (no mesh library needed)."""
-    try:
-        with open(path, "rb") as f:
-            for _ in range(50):
-                line = f.readline()
-                if line.startswith(b"element vertex"):
-                    return int(line.split()[2])
-                if line.startswith(b"end_header") or not line:
-                    break
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
 def row_from_summary(name: str, recording: str, run_dir: Path, summary: dict, seconds: float) -> dict:
+    from .export.mesh import ply_vertex_count
+
     metrics = summary.get("metrics") or {}
     stages = summary.get("stages") or {}
     mesh = run_dir / "mesh.ply"
@@ -71,7 +58,7 @@ def row_from_summary(name: str, recording: str, run_dir: Path, summary: dict, se
         "ate_rmse_m": metrics.get("ate_rmse_m"),
         "fscore": metrics.get("fscore"),
         "mesh_mb": round(mesh.stat().st_size / 1e6, 3) if mesh.is_file() else None,
-        "mesh_vertices": _mesh_vertices(mesh) if mesh.is_file() else None,
+        "mesh_vertices": ply_vertex_count(mesh) if mesh.is_file() else None,
         "stages_ran": sum(1 for s in stages.values() if s.get("status") == "ran"),
         "stages_cached": sum(1 for s in stages.values() if s.get("status") == "cached"),
         "seconds": round(seconds, 2), "error": "",

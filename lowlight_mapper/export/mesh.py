@@ -20,6 +20,21 @@ from ..errors import InputError
 FORMATS = ("ply", "obj", "glb")
 
 
+def ply_vertex_count(path: str | Path) -> int | None:
+    """The ``element vertex N`` of a PLY file's header, without a mesh library (None when it does not say)."""
+    try:
+        with open(path, "rb") as f:
+            for _ in range(50):
+                line = f.readline()
+                if line.startswith(b"element vertex"):
+                    return int(line.split()[2])
+                if line.startswith(b"end_header") or not line:
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def _colors_u8(colors: np.ndarray | None, n: int) -> np.ndarray | None:
     if colors is None or len(colors) != n:
         return None

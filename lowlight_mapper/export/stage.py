@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import Trajectory
 from .config import ExportConfig
+from .mesh import ply_vertex_count
 
 log = logging.getLogger(__name__)
 
@@ -112,7 +113,7 @@ def export_stage(cfg: ExportConfig, fuse_dir: str | Path | None, refine_dir: str
         else:
             log.warning("export: no COLMAP model in %s; sparse/ not exported", refine_dir)
         if refine_dir is not None and (refine_dir / "sparse.ply").is_file():
-            empty = _ply_vertex_count(refine_dir / "sparse.ply") == 0  # Open3D would print an error reading it
+            empty = ply_vertex_count(refine_dir / "sparse.ply") == 0  # Open3D would print an error reading it
             pcd = None if empty else o3d.io.read_point_cloud(str(refine_dir / "sparse.ply"))
             if pcd is None or not pcd.has_points():
                 log.warning("export: %s holds no point; sparse.ply not exported", refine_dir / "sparse.ply")
@@ -182,17 +183,3 @@ def write_model_images(sparse_dir: Path, frames, images_dir: Path) -> int:
     tmp.replace(images_dir)
     return n
 
-
-def _ply_vertex_count(path: Path) -> int | None:
-    """The ``element vertex N`` of a PLY header (None when the header does not say)."""
-    with open(path, "rb") as f:
-        head = f.read(4096)
-    for line in head.split(b"\n"):
-        if line.startswith(b"element vertex "):
-            try:
-                return int(line.split()[2])
-            except (IndexError, ValueError):
-                return None
-        if line.strip() == b"end_header":
-            break
-    return None
