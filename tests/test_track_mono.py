@@ -163,8 +163,10 @@ def test_mono_local_ba_keeps_a_forward_turning_walk_in_one_segment():
     assert len(idx) == len(frames) and all(r.status == "tracked" for r in res[1:])
     assert {r.segment for r in res} == {0}
     assert ate < 0.035 * path  # measured 2.5 % of the 1.2 m path
-    assert len(tr.map_xyz) > 100  # measured 148
-    off = MonoTracker(TrackConfig(mono_local_ba=False), intr)
+    assert len(tr.map_xyz) > 100  # measured 166 (148 before session 10's window of 8 keyframes)
+    # the tracker before the BA (and before session 10's mono_tri_first_obs / mono_local_map_keyframes, which also
+    # hold this walk without the BA: see tests/test_track_mono_turn.py)
+    off = MonoTracker(TrackConfig(mono_local_ba=False, mono_tri_first_obs=False, mono_local_map_keyframes=0), intr)
     res_off = [off.process(i, i / 30.0, f.grey_u8, None) for i, f in enumerate(frames)]
     assert sum(r.status == "lost" for r in res_off) >= 5  # measured 7 (frames 41-47)
 

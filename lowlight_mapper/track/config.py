@@ -84,6 +84,17 @@ class TrackConfig:
     mono_ba_iterations: int = 10
     mono_ba_loss_px: float = 1.0
     mono_ba_min_angle_deg: float = 1.0
+    # monocular: a track without a point is triangulated first against its first keyframe observation in the segment
+    # when that keyframe is older than the local window (the longest baseline), then against the window's keyframes
+    # as before. In a turn keyframes come every 2 frames and the window spans ~12; the demo site as an MJPG video went
+    # from 1 to 4 of 5 seeds tracked in one segment, the site bag and the kitchens within their seed spread
+    # (docs/notes/track.md, Session 10 (monoturn)). false: the window only (the tracker before)
+    mono_tri_first_obs: bool = True
+    # monocular: keyframes of the local map (new points are triangulated against them, their points kept for
+    # tracking); 0 = local_map_keyframes (5, the tracker before). With mono_tri_first_obs, 8 held the video's turn in
+    # one segment on 5 of 5 seeds (first_obs alone 4 of 5); site bag and kitchens within their seed spread, the refined
+    # ATE means lower (docs/notes/track.md, Session 10 (monoturn))
+    mono_local_map_keyframes: int = 8
     # write stats.png: null (default) = the `track` command writes it, a pipeline run does not (its report.html
     # has the same plot; matplotlib then stays out of the mapping time: ~0.5 s of CPU); true / false: always / never
     stats_plot: Optional[bool] = None
@@ -126,6 +137,9 @@ class TrackConfig:
             raise ValueError(f"icp_method must be projective or open3d, got {self.icp_method!r}")
         if self.local_map_keyframes < 1 or self.reloc_keyframes < 1:
             raise ValueError("local_map_keyframes and reloc_keyframes must be >= 1")
+        if self.mono_local_map_keyframes < 0:
+            raise ValueError(f"mono_local_map_keyframes must be >= 0 (0 = local_map_keyframes), got "
+                             f"{self.mono_local_map_keyframes}")
         if self.mono_ba_keyframes < 3:
             raise ValueError(f"mono_ba_keyframes must be >= 3 (two are held fixed), got {self.mono_ba_keyframes}")
         if self.mono_ba_iterations < 1 or self.mono_ba_loss_px <= 0:

@@ -14,8 +14,12 @@ median depth of the first points is 1, and it is said so in the log and in the o
    until then, ``tracked`` after).
 2. Tracking: PnP RANSAC (seeded) + motion prior + LM on the tracks that carry a map point.
 3. Keyframes (parallax / tracked share): tracks without a point are triangulated between the
-   current keyframe and the oldest recent keyframe that saw them (under ``mono_ba_min_angle_deg``
-   with the local bundle adjustment, else ``mono_min_angle_deg``); then, with ``mono_local_ba``,
+   current keyframe and the oldest keyframe that saw them: with ``mono_tri_first_obs`` the track's
+   first keyframe of the segment even when it has left the window (the longest baseline; in a turn the
+   window spans only ~12 frames), then the window's keyframes (the last ``mono_local_map_keyframes``,
+   0 = ``local_map_keyframes``; points of dead tracks outside it are forgotten), oldest first (angle at least
+   ``mono_ba_min_angle_deg`` with the local bundle adjustment, else ``mono_min_angle_deg``; reprojection
+   within 2 x ``ransac_threshold_px`` in both); then, with ``mono_local_ba``,
    a local bundle adjustment (pycolmap, in memory) over the last ``mono_ba_keyframes`` keyframes
    and the points they see twice or more, the oldest two keyframes held fixed (gauge and scale):
    poses of the other keyframes (their rows in the trajectory too) and points refined, points that
@@ -80,6 +84,7 @@ class MonoTracker(TrackerBase):
         self.pending: list[tuple[FrameResult, np.ndarray, np.ndarray]] = []  # frames waiting for the start
         self.initialised = False
         self._scale_logged = False
+        self.first_kf: dict[int, int] = {}  # track id -> index (in self.keyframes) of its first keyframe observation
 
     # ---- keyframes and map -------------------------------------------------------------------
     def _add_keyframe(self, index, timestamp, pose, ids, uv, grey) -> Keyframe:
@@ -87,28 +92,48 @@ class MonoTracker(TrackerBase):
                       np.zeros(len(ids)), grey=grey)
         kf.extra["pos"] = {int(t): k for k, t in enumerate(ids.tolist())}
         self.keyframes.append(kf)
+        n = len(self.keyframes) - 1
+        fk = self.first_kf
+        for t in kf.extra["pos"]:
+            if t not in fk or self.keyframes[fk[t]].segment != self.segment:
+                fk[t] = n
         return kf
 
     def _triangulate_new(self, kf: Keyframe) -> int:
-        """Triangulate kf's tracks that have no point against older keyframes of the window."""
+        """Triangulate kf's tracks that have no point: with ``mono_tri_first_obs`` first against the keyframe that
+        saw the track first when that one is older than the window (the longest baseline), then against the older
+        keyframes of the window, oldest first."""
         cfg = self.cfg
-        older = [k for k in self.recent_keyframes(cfg.local_map_keyframes + 1) if k is not kf][::-1]  # oldest first
+        n_win = cfg.mono_local_map_keyframes or cfg.local_map_keyframes
+        older = [k for k in self.recent_keyframes(n_win + 1) if k is not kf][::-1]  # oldest first
         todo = {int(t): i for i, t in enumerate(kf.ids.tolist()) if int(t) not in self.map_xyz}
-        added = 0
         cfw_b = invert_pose(kf.world_from_cam)
-        for ok_kf in older:
+        min_angle = cfg.mono_ba_min_angle_deg if cfg.mono_local_ba else cfg.mono_min_angle_deg
+        groups: list[tuple[Keyframe, list[tuple[int, int, int]]]] = []
+        if cfg.mono_tri_first_obs:
+            # tracks first seen by a keyframe older than the window: that observation first (the longest baseline)
+            win = {id(k) for k in older}
+            by_kf: dict[int, list[tuple[int, int, int]]] = {}
+            for t, i in todo.items():
+                j = self.first_kf.get(t)
+                if j is not None:
+                    a_kf = self.keyframes[j]
+                    if a_kf is not kf and id(a_kf) not in win and a_kf.segment == kf.segment:
+                        by_kf.setdefault(j, []).append((t, i, a_kf.extra["pos"][t]))
+            groups = [(self.keyframes[j], pairs) for j, pairs in sorted(by_kf.items())]
+        added = 0
+        for a_kf, pairs in groups + [(k, None) for k in older]:
             if not todo:
                 break
-            pairs = [(t, i, ok_kf.extra["pos"][t]) for t, i in todo.items() if t in ok_kf.extra["pos"]]
+            if pairs is None:
+                pairs = [(t, i, a_kf.extra["pos"][t]) for t, i in todo.items() if t in a_kf.extra["pos"]]
+            else:
+                pairs = [p for p in pairs if p[0] in todo]
             if not pairs:
                 continue
-            ids = np.array([p[0] for p in pairs])
-            uv_b = kf.uv[[p[1] for p in pairs]]
-            uv_a = ok_kf.uv[[p[2] for p in pairs]]
-            X, good = triangulate(self.K, invert_pose(ok_kf.world_from_cam), cfw_b, uv_a, uv_b,
-                                  2.0 * cfg.ransac_threshold_px,
-                                  cfg.mono_ba_min_angle_deg if cfg.mono_local_ba else cfg.mono_min_angle_deg)
-            for t, x, g in zip(ids.tolist(), X, good):
+            X, good = triangulate(self.K, invert_pose(a_kf.world_from_cam), cfw_b, a_kf.uv[[p[2] for p in pairs]],
+                                  kf.uv[[p[1] for p in pairs]], 2.0 * cfg.ransac_threshold_px, min_angle)
+            for (t, _, _), x, g in zip(pairs, X, good):
                 if g:
                     self.map_xyz[t] = x
                     self.map_kf[t] = len(self.keyframes) - 1
@@ -117,10 +142,12 @@ class MonoTracker(TrackerBase):
         kf.extra["xyz"] = {int(t): self.map_xyz[int(t)] for t in kf.ids.tolist() if int(t) in self.map_xyz}
         # forget points of dead tracks outside the window
         live = set(kf.ids.tolist())
-        oldest = len(self.keyframes) - 1 - cfg.local_map_keyframes
+        oldest = len(self.keyframes) - 1 - n_win
         for t in [t for t, k in self.map_kf.items() if k < oldest and t not in live]:
             del self.map_xyz[t]
             del self.map_kf[t]
+        for t in [t for t in self.first_kf if t not in live]:
+            del self.first_kf[t]
         self.release_images(max(cfg.reloc_keyframes, 2))
         return added
 
@@ -399,6 +426,7 @@ class MonoTracker(TrackerBase):
         self.ref = None
         self.map_xyz.clear()
         self.map_kf.clear()
+        self.first_kf.clear()
         self.fe.reset()
 
     def _backfill(self) -> None:
