@@ -170,18 +170,22 @@ def test_bad_input_is_one_line_error(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", ["20_track", "40_fuse"])
 def test_sigkill_real_cli_mid_stage_then_resume(site, full_run, tmp_path, stage):
-    """Kill `lowlight-mapper run` while a stage writes, rerun: same outputs as the uninterrupted run."""
+    """Kill `lowlight-mapper run` while a stage writes (the stages before it complete), rerun: same outputs as the
+    uninterrupted run. Enhance and track run concurrently by default: track's temporary folder appears when enhance
+    starts, so the kill waits for enhance's folder too (a kill while both run is tests/test_pipeline_overlap.py's)."""
     run = tmp_path / "killed"
     exe = Path(sys.executable).with_name("lowlight-mapper")
     cmd = [str(exe), "-q", "run", str(site), "--recipe", "synthetic_site", "--out", str(run), *_enhance_override()]
     env = dict(os.environ, OMP_NUM_THREADS="1")
+    before = [n for n in ("00_read", "10_enhance", "20_track", "30_refine") if n < stage]
     proc = subprocess.Popen(cmd, env=env)
     try:
         deadline = time.time() + 300
-        while time.time() < deadline and not list(run.glob(f".{stage}.tmp-*")):
+        while time.time() < deadline and not (list(run.glob(f".{stage}.tmp-*"))
+                                               and all((run / n).is_dir() for n in before)):
             assert proc.poll() is None, "the run ended before the stage started"
             time.sleep(0.01)
-        time.sleep(0.2)
+        time.sleep(0.2 if stage != "20_track" else 0.02)  # track, beside enhance, may have little left to do
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
