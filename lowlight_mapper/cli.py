@@ -60,15 +60,6 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def _join_warm_imports() -> None:
-    """Let the pipeline's background import thread finish before the process exits (see
-    :func:`lowlight_mapper.pipeline.join_warm_imports`: when a run failed early, the interpreter used to exit in the
-    middle of Open3D's import and the C++ runtime aborted, exit code 134 instead of 1)."""
-    from .pipeline import join_warm_imports
-
-    join_warm_imports()
-
-
 def _setup_logging(verbose: int, quiet: bool) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose >= 2 else logging.INFO)
     handler = logging.StreamHandler(sys.stderr)
@@ -109,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _dispatch(args)
     finally:
-        _join_warm_imports()
+        from .pipeline import join_warm_imports
+
+        join_warm_imports()  # a run that failed early must not exit in the middle of Open3D's import (exit 134)
         if previous is not None:
             import signal
 

@@ -27,12 +27,10 @@ def run(args) -> int:
     import time
     from pathlib import Path
 
-    from ..errors import InputError
+    from ..errors import ConfigError, InputError
     from ..io import open_sequence
     from ..io.write import write_sequence
-    from .common import load_recipe_from_args
-
-    from ..errors import ConfigError
+    from .common import check_output, load_recipe_from_args
 
     for flag, v in (("--rate", args.rate), ("--depth-scale", args.depth_scale)):
         if v is not None and not v > 0:  # 0 was taken as "unset", a negative value written as it is
@@ -49,8 +47,6 @@ def run(args) -> int:
             pass
     if dst.resolve() == src.resolve():
         raise InputError(dst, "output is the input")
-    from .common import check_output
-
     if not (args.overwrite and dst.exists()):
         check_output(dst, "file" if fmt == "bag" else "dir")
     else:

@@ -90,9 +90,7 @@ def run(args) -> int:
 
     from ..io import open_sequence
     from ..synth.darken import darken_sequence
-    from .common import load_recipe_from_args
-
-    from .common import check_output
+    from .common import check_output, load_recipe_from_args
 
     params = params_from_args(args)
     recipe = load_recipe_from_args(args)

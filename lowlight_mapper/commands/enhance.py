@@ -60,9 +60,6 @@ def run(args) -> int:
     return 0
 
 
-PHOTO_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
 def _check_output(src, dst, fmt, recipe, force: bool = False) -> None:
     """What ``enhance`` would fail on only after the work (or with a misleading message), said first.
 
@@ -70,6 +67,7 @@ def _check_output(src, dst, fmt, recipe, force: bool = False) -> None:
     not find a writer"; a photo into a folder that does not exist in "could not write the image
     (unknown extension?)"; a EuRoC folder or a video in "cannot write format 'euroc'" after reading it.
     """
+    from ..enhance.files import PHOTO_EXTS
     from ..errors import InputError
     from .common import check_output
 
@@ -78,7 +76,7 @@ def _check_output(src, dst, fmt, recipe, force: bool = False) -> None:
             check_output(dst, "dir")
             return
         if dst.suffix.lower() not in PHOTO_EXTS:
-            raise InputError(dst, f"the enhanced photo needs an image extension ({', '.join(PHOTO_EXTS)}), "
+            raise InputError(dst, f"the enhanced photo needs an image extension ({', '.join(sorted(PHOTO_EXTS))}), "
                                   "or give an existing folder")
         check_output(dst, "file")
         dst.parent.mkdir(parents=True, exist_ok=True)

@@ -63,20 +63,18 @@ def run(args) -> int:
         cfg.validate()
     except ValueError as e:
         raise ConfigError(f"train: {e}") from None
-    from pathlib import Path as _P
+    from pathlib import Path
 
     from .common import check_output
 
     if args.steps < 1 and not args.resume:
         raise ConfigError("train: --steps must be >= 1 (0 steps would write untrained weights)")
-    if _P(args.out).suffix.lower() != ".pt":
+    if Path(args.out).suffix.lower() != ".pt":
         raise ConfigError(f"train: --out {args.out}: the weights file must end in .pt (its ONNX copy is written "
                           "beside it as .onnx)")
     check_output(args.out, "file")
     meta = train(cfg, args.data, args.out, resume=args.resume)
     loss = meta.get("loss_last100", {})
-    from pathlib import Path
-
     print(f"wrote {args.out} (and {Path(args.out).with_suffix('.onnx').name}): {meta['steps']} steps in {meta['wall_s']:.0f} s on {meta['images']} images; "
           f"loss (last 100 steps) total {loss.get('total', float('nan')):.3f} "
           f"ecl {loss.get('ecl', float('nan')):.4f} isl {loss.get('isl', float('nan')):.5f} idl {loss.get('idl', float('nan')):.4f}")
