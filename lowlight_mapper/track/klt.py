@@ -120,6 +120,20 @@ def _disc_stamper():
     return _STAMPER[0]
 
 
+def ratio_image(grey: np.ndarray, box_px: int, eps: float) -> np.ndarray:
+    """uint8 ``grey * (128 + eps) / (box mean of grey + eps)``: invariant to a gain that varies slowly over the image.
+
+    A corner's patch scaled by a gain that changes along the track (vignetting towards the border, a lamp's
+    falloff, exposure) pulls LK off the corner; on the ratio the patch keeps its values. ~1 ms at 640x480.
+    """
+    import cv2
+
+    f = grey.astype(np.float32)
+    mean = cv2.boxFilter(f, -1, (box_px, box_px), borderType=cv2.BORDER_REFLECT)
+    mean += np.float32(eps)
+    return cv2.convertScaleAbs(cv2.divide(f, mean, scale=128.0 + float(eps)))
+
+
 class KLTFrontEnd:
     """Shi-Tomasi corners tracked by pyramidal LK with a forward-backward check."""
 
@@ -161,7 +175,9 @@ class KLTFrontEnd:
     # ---- building blocks ---------------------------------------------------------------------
     def _pyramid(self, grey: np.ndarray):
         # OpenCV's Python binding (5.x) does not take prebuilt pyramids in calcOpticalFlowPyrLK,
-        # so the image itself is the "pyramid" handed around.
+        # so the image itself (or its photometric normalisation) is the "pyramid" handed around.
+        if self.cfg.lk_photometric == "ratio":
+            return ratio_image(grey, self.cfg.lk_photometric_box_px, self.cfg.lk_photometric_eps)
         return grey
 
     def flow(self, pyr_a, pyr_b, uv_a: np.ndarray, levels: int | None = None,
@@ -313,7 +329,7 @@ class KLTFrontEnd:
         if self.prev_grey is None:
             return np.zeros((0, 2), np.float32), np.zeros(0, bool)
         lv = self.cfg.lk_levels + 1 if levels is None else levels
-        uv, ok = self.flow(np.ascontiguousarray(grey_a), self.prev_grey, uv_a, levels=lv)
+        uv, ok = self.flow(self._pyramid(np.ascontiguousarray(grey_a)), self.prev_pyr, uv_a, levels=lv)
         ok &= self._inside(uv, self.prev_grey.shape)
         return uv, ok
 
