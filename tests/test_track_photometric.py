@@ -28,13 +28,13 @@ def _image(scene, dx, dy, gain):
     return np.clip(40 + 120 * t * gain, 0, 255).astype(np.uint8)
 
 
-def _track_error(mode: str, gain_b) -> tuple[float, int]:
+def _track_error(mode: str, gain_b, eps: float = 4.0) -> tuple[float, int]:
     """(mean error px, tracks kept) from an image under a vignetting to the moved scene under ``gain_b``."""
     scene = _scene()
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     vignetting = 1 - 0.5 * ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
     dx, dy = 1.8, 0.9
-    fe = KLTFrontEnd(replace(TrackConfig(), lk_photometric=mode))
+    fe = KLTFrontEnd(replace(TrackConfig(), lk_photometric=mode, lk_photometric_eps=eps))
     t0 = fe.track(_image(scene, 0, 0, vignetting))
     t1 = fe.track(_image(scene, dx, dy, gain_b(vignetting, xx)))
     at = dict(zip(t1.ids.tolist(), t1.uv))
@@ -46,8 +46,11 @@ def test_ratio_tracks_hold_under_an_exposure_change_and_a_gain_ramp():
     # exposure down 24 % and a left-right ramp of +-9 %: plain LK slides off by pixels, the ratio stays sub-pixel
     change = lambda v, xx: v * 0.76 * (1 + 0.18 * (xx / W - 0.5))  # noqa: E731
     (plain, n_plain), (ratio, n_ratio) = _track_error("none", change), _track_error("ratio", change)
-    assert ratio < 0.1 and n_ratio > 190  # of 200
-    assert n_plain < 0.6 * n_ratio and plain > 3 * ratio  # the FB check drops half, those kept are off
+    assert ratio < 0.1 and n_ratio > 190  # of 200 (eps 4: the full normalisation; measured 0.058 px)
+    assert n_plain < 0.6 * n_ratio and plain > 10 * ratio  # the FB check drops half, those kept are off (12 px)
+    # the default eps (32) normalises the dark parts less: still sub-pixel where plain LK is lost
+    ratio32, n32 = _track_error("ratio", change, TrackConfig().lk_photometric_eps)
+    assert ratio32 < 0.15 and n32 > 150 and plain > 10 * ratio32  # measured 0.11 px, 189 tracks
 
 
 def test_ratio_costs_nothing_without_a_gain_change():
@@ -70,7 +73,7 @@ def test_ratio_image_cancels_a_smooth_gain():
 def test_relocalisation_flow_uses_the_same_images():
     # flow_from (an older keyframe into the last image) must compare ratio with ratio, not raw with ratio
     scene = _scene()
-    fe = KLTFrontEnd(replace(TrackConfig(), lk_photometric="ratio"))
+    fe = KLTFrontEnd(replace(TrackConfig(), lk_photometric="ratio", lk_photometric_eps=4.0))
     a = _image(scene, 0, 0, 1.0)
     t0 = fe.track(a)
     fe.track(_image(scene, 2.0, 1.0, 0.7))
@@ -84,3 +87,22 @@ def test_relocalisation_flow_uses_the_same_images():
 def test_validation(bad):
     with pytest.raises(ValueError):
         replace(TrackConfig(), **bad).validate()
+
+
+def test_auto_is_ratio_for_rgbd_and_none_for_monocular():
+    from lowlight_mapper.geometry import Intrinsics
+    from lowlight_mapper.track.klt import make_frontend
+    from lowlight_mapper.track.stage import make_tracker
+
+    cfg = TrackConfig()
+    assert cfg.lk_photometric == "auto"
+    assert make_frontend(cfg, "rgbd").cfg.lk_photometric == "ratio"
+    assert make_frontend(cfg, "mono").cfg.lk_photometric == "none"
+    assert make_frontend(cfg).cfg.lk_photometric == "none"  # no back end named: the plain image
+    assert make_frontend(replace(cfg, lk_photometric="none"), "rgbd").cfg.lk_photometric == "none"
+    intr = Intrinsics(W, H, 500.0, 500.0, W / 2, H / 2)
+    assert make_tracker(cfg, intr, "rgbd").fe.cfg.lk_photometric == "ratio"
+    assert make_tracker(cfg, intr, "mono").fe.cfg.lk_photometric == "none"
+    scene = _image(_scene(), 0, 0, 1.0)
+    assert not np.array_equal(make_frontend(cfg, "rgbd")._pyramid(scene), scene)
+    assert make_frontend(cfg, "mono")._pyramid(scene) is scene

@@ -34,16 +34,25 @@ def test_redkitchen_first_100_frames_ate(kitchen100):
 
 
 def test_redkitchen_dark_stretch_keeps_the_track(kitchen100):
-    """Frames 40-59 nearly black (colour only): depth carries the pose, nothing is lost."""
+    """Frames 40-59 nearly black (colour only, grey levels 0-6): LK on the plain image fails there and depth carries
+    the pose; LK on the ratio image (the RGB-D default) still tracks them. Nothing is lost either way."""
+    from dataclasses import replace
+
     from lowlight_mapper.bench.track import evaluate, run_ours
 
     seq, frames = kitchen100
     greys = [f["grey"] if not 40 <= f["index"] < 60 else (f["grey"] // 40) for f in frames]
-    r = run_ours(frames, greys, seq.intrinsics, TrackConfig())
+    r = run_ours(frames, greys, seq.intrinsics, replace(TrackConfig(), lk_photometric="none"))
     ev = evaluate(r["poses"], frames)
     assert r["share"] == 1.0 and r["segments"] == 1
     assert r["depth_carried"] >= 5
-    assert ev["ate_sim3"] < 0.015  # measured 6.4 mm (SE3 14.7 mm), 21 frames carried by depth
+    assert ev["ate_sim3"] < 0.015  # measured 6.2 mm (SE3 13.5 mm), 21 frames carried by depth
+    assert ev["ate_se3"] < 0.03
+    r = run_ours(frames, greys, seq.intrinsics, TrackConfig())
+    ev = evaluate(r["poses"], frames)
+    assert r["share"] == 1.0 and r["segments"] == 1
+    assert r["depth_carried"] < 5  # measured 2: colour holds on the ratio image
+    assert ev["ate_sim3"] < 0.015  # measured 6.1 mm (SE3 9.4 mm)
     assert ev["ate_se3"] < 0.03
 
 

@@ -610,6 +610,7 @@ class BagSequence(Sequence):
             last = int(self._sel[-1])
             counter = -1
             idle = 0
+            given = 0
             while True:
                 ok, fs = pipe.try_wait_for_frames(1000)
                 if not ok:
@@ -642,7 +643,11 @@ class BagSequence(Sequence):
                 if self._has_depth:
                     df = fs.get_depth_frame()
                     depth = np.asanyarray(df.get_data()).copy() if df else np.zeros(color.shape[:2], np.uint16)
+                given += 1
                 yield self._make_frame(pos, color, depth)
+            if given < len(self._sel):
+                # seen under heavy CPU load: librealsense's playback pipeline drops a frame even when not real time
+                log.warning("%s: pyrealsense2 playback delivered %d of %d frames", self.path, given, len(self._sel))
         except RuntimeError as e:
             raise InputError(self.path, f"playback failed: {e}") from None
         finally:

@@ -34,10 +34,12 @@ class TrackConfig:
     fb_levels: int = -1
     # LK on a photometrically normalised image (each pixel divided by its local mean): vignetting, lamp falloff and
     # exposure changes scale a corner's patch as it crosses the image, which biases LK along its texture and makes
-    # tracks slide (session 11, docs/notes/track.md). none: LK on the image itself | ratio: on image / box mean
-    lk_photometric: str = "none"
+    # tracks slide (session 11, docs/notes/track.md). none: LK on the image itself | ratio: on image / box mean |
+    # auto: ratio for RGB-D (synthetic site: VO ATE -35 %, refined -50 %; kitchens a tie), none for monocular (the
+    # site video lost frames in its dark turn with it)
+    lk_photometric: str = "auto"
     lk_photometric_box_px: int = 15  # side of the box whose mean divides each pixel (odd)
-    lk_photometric_eps: float = 16.0  # grey levels added to the mean (dark regions: limits the noise gain)
+    lk_photometric_eps: float = 32.0  # grey levels added to the box mean: how far dark regions are normalised (16 / 32 / 64 measured)
     # new corners only on frames with fewer live tracks than this share of max_corners (1 = on every frame
     # that lost one: "replenished to max_corners"). 0.95 / 0.9 detect on 37 % / 21 % of the kitchen's
     # frames (front end 25 -> 19 / 17 ms CPU) but only 91 % / 70 % of the demo's (22 tracks lost per
@@ -127,8 +129,8 @@ class TrackConfig:
             raise ValueError(f"lk_levels must be in 0..8, got {self.lk_levels}")
         if self.rgbd_ransac_threshold_px < 0 or self.depth_weight < 0:
             raise ValueError("rgbd_ransac_threshold_px and depth_weight must be >= 0")
-        if self.lk_photometric not in ("none", "ratio"):
-            raise ValueError(f"lk_photometric must be none | ratio, got {self.lk_photometric!r}")
+        if self.lk_photometric not in ("auto", "none", "ratio"):
+            raise ValueError(f"lk_photometric must be auto | none | ratio, got {self.lk_photometric!r}")
         if self.lk_photometric_box_px < 3 or self.lk_photometric_box_px % 2 == 0 or not self.lk_photometric_eps > 0:
             raise ValueError(f"lk_photometric_box_px must be odd and >= 3 and lk_photometric_eps > 0, got "
                              f"{self.lk_photometric_box_px}, {self.lk_photometric_eps}")

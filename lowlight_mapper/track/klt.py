@@ -16,7 +16,7 @@ backward flow returns within ``fb_threshold_px`` of where they started.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -431,8 +431,11 @@ class ORBFrontEnd(KLTFrontEnd):
         return super().flow_from(grey_a, uv_a, levels)
 
 
-def make_frontend(cfg: TrackConfig) -> KLTFrontEnd:
-    """The front end the config names (``klt``, ``klt-lowq`` or ``orb``)."""
+def make_frontend(cfg: TrackConfig, mode: str | None = None) -> KLTFrontEnd:
+    """The front end the config names (``klt``, ``klt-lowq`` or ``orb``) for a back end of ``mode``
+    (``lk_photometric: auto`` is ``ratio`` for ``rgbd``, else ``none``)."""
+    if cfg.lk_photometric == "auto":
+        cfg = replace(cfg, lk_photometric="ratio" if mode == "rgbd" else "none")
     if cfg.frontend == "orb":
         return ORBFrontEnd(cfg)
     return KLTFrontEnd(cfg)

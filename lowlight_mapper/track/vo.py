@@ -250,7 +250,7 @@ class TrackerBase:
         self.cfg = cfg
         self.intr = intrinsics
         self.K = intrinsics.K
-        self.fe = make_frontend(cfg)
+        self.fe = make_frontend(cfg, self.mode)
         self.keyframes: list[Keyframe] = []
         self.segment = -1
         self.last_pose: np.ndarray | None = None  # pose of the last frame that had one
