@@ -442,13 +442,13 @@ def speed_table(seq, intr: Intrinsics, n: int = 150) -> Table:
 
     frames = load_frames(_Head(seq, n))
     t = Table("Speed (640x480, 200 corners)", ["part", "ms/frame", "frames/s"])
-    for fe_name in ("klt", "klt-lowq", "orb"):
-        fe = make_frontend(TrackConfig(frontend=fe_name))
+    for fe_name, mode in (("klt", None), ("klt", "rgbd"), ("klt-lowq", None), ("orb", None)):
+        fe = make_frontend(TrackConfig(frontend=fe_name), mode)  # mode rgbd: LK on the ratio image (its default)
         t0 = time.perf_counter()
         for f in frames:
             fe.track(f["grey"])
         ms = (time.perf_counter() - t0) * 1000.0 / len(frames)
-        t.add(f"front end {fe_name}", ms, 1000.0 / ms)
+        t.add(f"front end {fe_name}" + (", ratio image (RGB-D default)" if mode else ""), ms, 1000.0 / ms)
     r = run_ours(frames, [f["grey"] for f in frames], intr, TrackConfig())
     t.add("RGB-D VO (klt, whole)", r["ms"], 1000.0 / r["ms"])
     return t
