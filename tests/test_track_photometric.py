@@ -63,11 +63,14 @@ def test_ratio_image_cancels_a_smooth_gain():
     scene = (60 + 120 * _scene(1)[:H, :W]).astype(np.float32)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
     gain = 0.5 + 0.5 * xx / W  # a factor 2 across the image
-    a = ratio_image(np.clip(scene, 0, 255).astype(np.uint8), 15, 1.0).astype(float)
-    b = ratio_image(np.clip(scene * gain, 0, 255).astype(np.uint8), 15, 1.0).astype(float)
+    raw_a, raw_b = np.clip(scene, 0, 255).astype(np.uint8), np.clip(scene * gain, 0, 255).astype(np.uint8)
+    a, b = ratio_image(raw_a, 15, 1.0), ratio_image(raw_b, 15, 1.0)
+    assert a.dtype == np.uint8 and a.shape == raw_a.shape
     inner = (slice(20, H - 20), slice(20, W - 20))
-    assert np.abs(a - b)[inner].mean() < 2.5  # grey levels, against ~60 between the raw images on average
-    assert a.dtype == float and ratio_image(np.zeros((8, 8), np.uint8), 3, 4.0).max() == 0  # black stays black
+    # grey levels: measured 0.58 between the ratio images against 29.8 between the raw ones
+    assert np.abs(a.astype(float) - b)[inner].mean() < 1.5
+    assert np.abs(raw_a.astype(float) - raw_b)[inner].mean() > 20
+    assert ratio_image(np.zeros((8, 8), np.uint8), 3, 4.0).max() == 0  # black stays black
 
 
 def test_relocalisation_flow_uses_the_same_images():

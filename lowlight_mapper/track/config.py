@@ -35,8 +35,8 @@ class TrackConfig:
     # LK on a photometrically normalised image (each pixel divided by its local mean): vignetting, lamp falloff and
     # exposure changes scale a corner's patch as it crosses the image, which biases LK along its texture and makes
     # tracks slide (session 11, docs/notes/track.md). none: LK on the image itself | ratio: on image / box mean |
-    # auto: ratio for RGB-D (synthetic site: VO ATE -35 %, refined -50 %; kitchens a tie), none for monocular (the
-    # site video lost frames in its dark turn with it)
+    # auto: ratio for RGB-D (refined ATE over 5 seeds: demo -12 %, raw 150-frame site -57 %; VO: demo -34 %, raw
+    # site +16 %; kitchens a tie), none for monocular (the site video lost frames in its dark turn with it)
     lk_photometric: str = "auto"
     lk_photometric_box_px: int = 15  # side of the box whose mean divides each pixel (odd)
     lk_photometric_eps: float = 32.0  # grey levels added to the box mean: how far dark regions are normalised (16 / 32 / 64 measured)

@@ -124,7 +124,7 @@ def ratio_image(grey: np.ndarray, box_px: int, eps: float) -> np.ndarray:
     """uint8 ``grey * (128 + eps) / (box mean of grey + eps)``: invariant to a gain that varies slowly over the image.
 
     A corner's patch scaled by a gain that changes along the track (vignetting towards the border, a lamp's
-    falloff, exposure) pulls LK off the corner; on the ratio the patch keeps its values. ~1 ms at 640x480.
+    falloff, exposure) pulls LK off the corner; on the ratio the patch keeps its values. ~0.5 ms at 640x480.
     """
     import cv2
 
