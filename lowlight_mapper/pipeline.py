@@ -425,6 +425,24 @@ def _section_config(recipe: Any, sections: tuple[str, ...]) -> dict:
     return {s: to_dict(getattr(recipe, s)) for s in sections}
 
 
+def _joins_warm_imports_on_failure(fn):
+    """A library caller whose run failed may exit at once: the background import thread (Open3D, numba kernels)
+    must not be cut off mid-import, or the C++ runtime aborts the process after the error (the CLI does the same
+    in its own exit path)."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except BaseException:
+            join_warm_imports()
+            raise
+
+    return wrapper
+
+
+@_joins_warm_imports_on_failure
 def run_pipeline(
     recording: str | Path,
     recipe: Any = None,
@@ -481,119 +499,112 @@ def run_pipeline(
     if from_name:
         forced |= set(names[names.index(from_name):])
 
-    try:
-        if overlap is None:
-            overlap = os.environ.get("LOWLIGHT_MAPPER_OVERLAP", "1") not in ("0", "")
-        run = RunDir(root)
-        t_start = time.perf_counter()
-        plan: list[dict] = []
-        with run.lock():
-            if not dry_run:
-                passive_openmp()
-            if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
-                # only what the stages of this invocation need (``--only refine`` loads neither Open3D nor trimesh)
-                to_run = [only_name] if only_name else names[names.index(from_name):] if from_name else names
-                warm_imports(**warm_plan(rec, to_run))
-            if not dry_run:
-                atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
-            digests = recording_digest(recording)
-            from . import __version__
+    if overlap is None:
+        overlap = os.environ.get("LOWLIGHT_MAPPER_OVERLAP", "1") not in ("0", "")
+    run = RunDir(root)
+    t_start = time.perf_counter()
+    plan: list[dict] = []
+    with run.lock():
+        if not dry_run:
+            passive_openmp()
+        if not dry_run and stages is STAGES and os.environ.get("LOWLIGHT_MAPPER_WARM_IMPORTS", "1") != "0":
+            # only what the stages of this invocation need (``--only refine`` loads neither Open3D nor trimesh)
+            to_run = [only_name] if only_name else names[names.index(from_name):] if from_name else names
+            warm_imports(**warm_plan(rec, to_run))
+        if not dry_run:
+            atomic_write_text(root / "recipe.yaml", dump_recipe(rec))
+        digests = recording_digest(recording)
+        from . import __version__
 
-            if not dry_run:
-                run.set_meta(recording=str(recording.resolve()), recipe=rec.name, lowlight_mapper=__version__,
-                             started=time.strftime("%Y-%m-%dT%H:%M:%S"), recording_digest=digests["recording"])
-            ctx = StageContext(recording, rec, run)
-            results: dict[str, StageResult] = {}
-            not_applicable: dict[str, str] = {}
+        if not dry_run:
+            run.set_meta(recording=str(recording.resolve()), recipe=rec.name, lowlight_mapper=__version__,
+                         started=time.strftime("%Y-%m-%dT%H:%M:%S"), recording_digest=digests["recording"])
+        ctx = StageContext(recording, rec, run)
+        results: dict[str, StageResult] = {}
+        not_applicable: dict[str, str] = {}
 
-            def inputs_of(st: Stage, extra: dict[str, StageResult] | None = None) -> dict[str, str]:
-                have = results if not extra else {**results, **extra}
-                inputs = dict(digests) if not st.needs else {}
-                for need in st.needs + st.optional_needs:
-                    if need in not_applicable or need not in names:
-                        continue
-                    if need in have:
-                        inputs[need] = have[need].key
-                    elif need in st.needs:
-                        raise StageError(f"stage {st.name} needs {need}, which did not run")
-                return inputs
+        def inputs_of(st: Stage, extra: dict[str, StageResult] | None = None) -> dict[str, str]:
+            have = results if not extra else {**results, **extra}
+            inputs = dict(digests) if not st.needs else {}
+            for need in st.needs + st.optional_needs:
+                if need in not_applicable or need not in names:
+                    continue
+                if need in have:
+                    inputs[need] = have[need].key
+                elif need in st.needs:
+                    raise StageError(f"stage {st.name} needs {need}, which did not run")
+            return inputs
 
-            joined: set[str] = set()  # stages already run together with the one before them
-            try:
-                for pos, st in enumerate(stages):
-                    if st.name in joined:
-                        continue
-                    if not dry_run and st.name not in EARLY_STAGES:
-                        warm_later()  # enhance is over: WARM_LATER (if any) may load now
-                    why = st.applies(ctx) if st.applies else None
-                    if why:
-                        log.info("stage %s: not applicable (%s)", st.name, why)
-                        not_applicable[st.name] = why
-                        if dry_run:
-                            plan.append({"stage": st.name, "status": "not applicable", "why": why})
-                        else:
-                            run.mark_stage(st.name, "not applicable", reason=why)
-                        continue
-                    if only_name and st.name != only_name:
-                        if names.index(st.name) > names.index(only_name):
-                            continue  # later stages may now be stale: they neither run nor feed the top level
-                        key = run.completed_key(st.name)
-                        if key is None:
-                            raise StageError(f"--only {only_name}: stage {st.name} has not run in {root} yet "
-                                             f"(run without --only first)")
-                        results[st.name] = _cached_result(run, st.name)
-                        ctx.done.append(st.name)
-                        continue
-                    inputs = inputs_of(st)
+        joined: set[str] = set()  # stages already run together with the one before them
+        try:
+            for pos, st in enumerate(stages):
+                if st.name in joined:
+                    continue
+                if not dry_run and st.name not in EARLY_STAGES:
+                    warm_later()  # enhance is over: WARM_LATER (if any) may load now
+                why = st.applies(ctx) if st.applies else None
+                if why:
+                    log.info("stage %s: not applicable (%s)", st.name, why)
+                    not_applicable[st.name] = why
                     if dry_run:
-                        version, cfg = st.code_version(), _section_config(rec, st.sections)
-                        status, why = run.explain(st.name, version, cfg, inputs, force=st.name in forced)
-                        plan.append({"stage": st.name, "status": status, "why": why})
-                        key = RunDir.stage_key(st.name, version, cfg, inputs)
-                        results[st.name] = StageResult(st.name, run.stage_dir(st.name), key, status == "up to date",
-                                                       0.0, {})
-                        if status != "up to date" and st.name == "00_read":
-                            plan.append({"stage": "...", "status": "unknown",
-                                         "why": "which later stages apply is known once the recording is read"})
-                            break
-                        continue
-                    partner = None
-                    if overlap and not only_name and st.streams_to and st.live is not None:
-                        partner = _overlap_partner(run, ctx, rec, stages, pos, inputs, inputs_of, forced)
-                    if partner is not None:
-                        other, other_inputs = partner
-                        res, res_other = _run_overlapped(run, ctx, rec, st, inputs, other, other_inputs, forced)
-                        results[st.name], results[other.name] = res, res_other
-                        ctx.done += [st.name, other.name]
-                        joined.add(other.name)
-                        continue
-                    res = run.run_stage(st.name, st.code_version(), _section_config(rec, st.sections), inputs,
-                                        lambda tmp, st=st: st.run(ctx, tmp), force=st.name in forced)
-                    results[st.name] = res
+                        plan.append({"stage": st.name, "status": "not applicable", "why": why})
+                    else:
+                        run.mark_stage(st.name, "not applicable", reason=why)
+                    continue
+                if only_name and st.name != only_name:
+                    if names.index(st.name) > names.index(only_name):
+                        continue  # later stages may now be stale: they neither run nor feed the top level
+                    key = run.completed_key(st.name)
+                    if key is None:
+                        raise StageError(f"--only {only_name}: stage {st.name} has not run in {root} yet "
+                                         f"(run without --only first)")
+                    results[st.name] = _cached_result(run, st.name)
                     ctx.done.append(st.name)
-            finally:
-                ctx.close()
-            if dry_run:
-                return {"run_dir": str(root.resolve()), "recipe": rec.name, "plan": plan}
-            published = publish_outputs(root, ctx.done)
-            summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start, t_start)
-            if report:
-                atomic_write_json(root / "report.json", summary)
-                try:
-                    from .export.report import write_report
+                    continue
+                inputs = inputs_of(st)
+                if dry_run:
+                    version, cfg = st.code_version(), _section_config(rec, st.sections)
+                    status, why = run.explain(st.name, version, cfg, inputs, force=st.name in forced)
+                    plan.append({"stage": st.name, "status": status, "why": why})
+                    key = RunDir.stage_key(st.name, version, cfg, inputs)
+                    results[st.name] = StageResult(st.name, run.stage_dir(st.name), key, status == "up to date",
+                                                   0.0, {})
+                    if status != "up to date" and st.name == "00_read":
+                        plan.append({"stage": "...", "status": "unknown",
+                                     "why": "which later stages apply is known once the recording is read"})
+                        break
+                    continue
+                partner = None
+                if overlap and not only_name and st.streams_to and st.live is not None:
+                    partner = _overlap_partner(run, ctx, rec, stages, pos, inputs, inputs_of, forced)
+                if partner is not None:
+                    other, other_inputs = partner
+                    res, res_other = _run_overlapped(run, ctx, rec, st, inputs, other, other_inputs, forced)
+                    results[st.name], results[other.name] = res, res_other
+                    ctx.done += [st.name, other.name]
+                    joined.add(other.name)
+                    continue
+                res = run.run_stage(st.name, st.code_version(), _section_config(rec, st.sections), inputs,
+                                    lambda tmp, st=st: st.run(ctx, tmp), force=st.name in forced)
+                results[st.name] = res
+                ctx.done.append(st.name)
+        finally:
+            ctx.close()
+        if dry_run:
+            return {"run_dir": str(root.resolve()), "recipe": rec.name, "plan": plan}
+        published = publish_outputs(root, ctx.done)
+        summary = build_summary(root, results, not_applicable, published, time.perf_counter() - t_start, t_start)
+        if report:
+            atomic_write_json(root / "report.json", summary)
+            try:
+                from .export.report import write_report
 
-                    write_report(root, summary, root / "report.html")
-                except Exception as e:  # the report must never lose a finished run
-                    log.warning("report.html not written: %s: %s", type(e).__name__, e)
-                    log.debug("report failure", exc_info=True)
-            run.set_meta(finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
-        return summary
-    except BaseException:
-        # a library caller whose run failed early may exit at once: the background import thread (Open3D, numba
-        # kernels) must not be cut off mid-import, or the C++ runtime aborts the process after the error (the CLI
-        # does the same in its own exit path)
-        join_warm_imports()
-        raise
+                write_report(root, summary, root / "report.html")
+            except Exception as e:  # the report must never lose a finished run
+                log.warning("report.html not written: %s: %s", type(e).__name__, e)
+                log.debug("report failure", exc_info=True)
+        run.set_meta(finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    return summary
 
 
 #: the stages during which the warm-import thread holds back :data:`WARM_LATER` (empty by default since

@@ -182,4 +182,3 @@ def write_model_images(sparse_dir: Path, frames, images_dir: Path) -> int:
     shutil.rmtree(images_dir, ignore_errors=True)
     tmp.replace(images_dir)
     return n
-
